@@ -1,0 +1,5 @@
+# A parameter: its full name and its value.
+
+string name
+
+ParameterValue value

@@ -1,0 +1,11 @@
+# A parameter event: parameters of one node set, changed or deleted atomically.
+
+builtin_interfaces/Time stamp
+
+string node
+
+Parameter[] new_parameters
+
+Parameter[] changed_parameters
+
+Parameter[] deleted_parameters

@@ -1,0 +1,459 @@
+"""Multi-layer von Karman atmosphere in frozen flow, as OPD in nm on the pupil grid.
+
+Each turbulent layer is an infinite phase screen (Assemat, Wilson & Gendron 2006, Opt. Express 14,
+988): the screen is a strip a little wider than the pupil that grows along its own axis, one row
+at a time, each new row drawn conditionally on a stencil of earlier rows from the exact von Karman
+covariance (:func:`soul_ao.physics.von_karman.phase_covariance_rad2`). A run of any length therefore
+never repeats. The stencil is multi-resolution: the last 4 rows whole, then rows ~1.5x further back
+each, keeping every (k // 2)-th column of row k, then 5 points across the strip at 2, 3 and 4 screen
+widths back (~34 m at SOUL scale). A screen moves along its own axis; the pupil samples it along the
+layer's wind direction through rotated coordinates, with bilinear interpolation for the sub-pixel
+shifts. Sampling coordinates and column weights are precomputed; a step costs a few vector
+operations on the valid pupil pixels per layer, plus, now and then, one new row (a ~165 x 770
+matrix-vector product at SOUL scale). The extrusion model is cached and shared by all layers.
+
+Screens are generated for r0 = 1 m (phase in rad at 500 nm) and scaled on output by
+``r0_layer^(-5/6)``, with ``r0_layer = r0 * weight^(-3/5)``: the layers' Cn2 fractions add up to
+the full r0, and a live seeing change is an exact rescaling of the same random fields.
+
+The screen pitch is the pupil pixel divided by an integer, at most ``MAX_SCREEN_PITCH_M`` (2x
+oversampled at 80 pupil pixels, 1x at 160), so that bilinear sampling between nodes does not wash out
+the smallest scales.
+
+Fidelity (measured, figures in test/test_atmosphere.py): the structure function of the summed,
+extruded screens is 0.92 .. 1.04 of von Karman theory from 0.2 m to 2 m, 0.87 .. 0.91 at 0.1 m (one
+pupil pixel, winds off the axes; 0.98 with winds along them), 0.89 .. 1.11 at 3 to 6 m. The raw
+extrusion alone, without pupil sampling, is within 4 % at all separations up to 3 m. Limits: like
+every Assemat screen built from a finite stencil, scales beyond the stencil (~34 m at SOUL scale,
+close to L0 = 40 m) are only approximately represented; and the interpolation smoothing at one
+pupil pixel changes with the sub-pixel position of the screen, a small frame-rate modulation of the
+highest spatial frequencies.
+
+Geometry: on-axis only. A layer's altitude is carried for bookkeeping but has no effect (no cone
+effect, no off-axis direction). ``wind_direction_deg`` is the direction in which the turbulence
+moves across the pupil, counter-clockwise from +x (pupil columns) towards +y (pupil rows).
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.linalg
+
+from soul_ao.errors import ConfigError
+from soul_ao.physics.pupil import Pupil
+from soul_ao.physics.von_karman import phase_covariance_rad2, r0_from_seeing, rad_to_nm
+
+# Rows of the stencil taken whole, nearest the new row.
+_FULL_ROWS = 4
+# Far part of the stencil: one sample row every screen width back, out to this many widths.
+_TAIL_WIDTHS = 4
+# Rows drawn ahead of need between compactions of the row buffer (a memmove of the kept rows).
+_HEADROOM_ROWS = 512
+# Gaussian deviates drawn per batch (rows' worth), so that a step rarely calls the generator.
+_NOISE_BATCH_ROWS = 256
+# Columns of margin around the pupil disc in the screen strip (bilinear neighbours + rounding).
+_STRIP_MARGIN = 5
+# Largest screen pitch in m. Bilinear interpolation half-way between screen nodes averages them and
+# cuts the structure function at one screen pixel by up to ~30 %; a screen pitch of D/160 (2x the
+# 80-pixel SOUL pupil, 1x a 160-pixel pupil) keeps the loss to a few % from 0.1 m (half a SOUL
+# sub-aperture) up.
+MAX_SCREEN_PITCH_M = 0.0515
+
+
+@dataclass(frozen=True)
+class TurbulentLayer:
+    """One frozen-flow turbulent layer.
+
+    Attributes:
+        altitude_m: height above the telescope in m (bookkeeping only: on-axis geometry).
+        weight: fraction of the integrated Cn2; the weights of an atmosphere sum to 1.
+        wind_speed_m_s: speed in m/s at which the layer moves across the pupil.
+        wind_direction_deg: direction of motion in deg, counter-clockwise from the pupil's +x axis.
+    """
+
+    altitude_m: float
+    weight: float
+    wind_speed_m_s: float
+    wind_direction_deg: float
+
+
+# The SOUL study atmosphere (facts.md): seeing 0.8" at 500 nm, L0 = 40 m. Directions are ours.
+SOUL_SEEING_ARCSEC = 0.8
+SOUL_OUTER_SCALE_M = 40.0
+SOUL_LAYERS: tuple[TurbulentLayer, ...] = (
+    TurbulentLayer(altitude_m=119.0, weight=0.70, wind_speed_m_s=2.0, wind_direction_deg=0.0),
+    TurbulentLayer(altitude_m=837.0, weight=0.06, wind_speed_m_s=4.0, wind_direction_deg=90.0),
+    TurbulentLayer(altitude_m=3045.0, weight=0.14, wind_speed_m_s=6.0, wind_direction_deg=180.0),
+    TurbulentLayer(altitude_m=12780.0, weight=0.10, wind_speed_m_s=25.0, wind_direction_deg=270.0),
+)
+
+
+def _check_finite(name: str, value: float) -> float:
+    """``value`` as a float, or ConfigError naming ``name`` if it is not a finite real number."""
+    try:
+        number = float(value)
+    except (TypeError, ValueError) as err:
+        raise ConfigError(f"{name} must be a real number, got {value!r}") from err
+    if not math.isfinite(number):
+        raise ConfigError(f"{name} must be finite, got {value!r}")
+    return number
+
+
+def _check_seeing(seeing_arcsec: float) -> float:
+    seeing = _check_finite("seeing_arcsec", seeing_arcsec)
+    if seeing <= 0:
+        raise ConfigError(f"seeing_arcsec must be > 0, got {seeing_arcsec!r}")
+    return seeing
+
+
+def _check_wind(name: str, speed_m_s: float, direction_deg: float) -> tuple[float, float]:
+    speed = _check_finite(f"{name} wind_speed_m_s", speed_m_s)
+    if speed < 0:
+        raise ConfigError(f"{name} wind_speed_m_s must be >= 0, got {speed_m_s!r}")
+    return speed, _check_finite(f"{name} wind_direction_deg", direction_deg)
+
+
+class _AssematModel:
+    """Stencil and conditioning matrices of the extrusion, for r0 = 1 m (shared by all layers).
+
+    A new row x (``width`` points) given the stencil values z is ``x = a z + b n``, n ~ N(0, 1):
+    ``a = C_xz C_zz^-1`` and ``b b^T = C_xx - a C_zx`` (Assemat et al. 2006, eqs. 5-6).
+    """
+
+    def __init__(self, width: int, pixel_m: float, outer_scale_m: float, oversampling: int = 1) -> None:
+        self.width = width
+        self.oversampling = oversampling
+        self.pitch_m = pixel_m
+        self.outer_scale_m = outer_scale_m
+        rows, cols = self._stencil(width)
+        self.length_rows = int(rows.max())  # rows the stencil reaches back
+        # Flat offsets of the stencil points from the start of the new row.
+        self.offsets = (-rows * width + cols).astype(np.intp)
+        z_pos = np.column_stack([-rows, cols])
+        x_pos = np.column_stack([np.zeros(width, dtype=np.intp), np.arange(width)])
+
+        def cov(p: np.ndarray, q: np.ndarray) -> np.ndarray:
+            # Points lie on the integer grid: evaluate the Bessel function once per distinct distance.
+            d2 = (p[:, None, 0] - q[None, :, 0]) ** 2 + (p[:, None, 1] - q[None, :, 1]) ** 2
+            unique, inverse = np.unique(d2, return_inverse=True)
+            values = phase_covariance_rad2(np.sqrt(unique) * pixel_m, 1.0, outer_scale_m)
+            return values[inverse].reshape(d2.shape)
+
+        c_zz, c_xz, c_xx = cov(z_pos, z_pos), cov(x_pos, z_pos), cov(x_pos, x_pos)
+        # C_zz is positive definite; a tiny diagonal load keeps the Cholesky factorisation safe.
+        jitter = 1e-12 * float(c_zz[0, 0])
+        factor = scipy.linalg.cho_factor(c_zz + jitter * np.eye(c_zz.shape[0]), lower=True)
+        self.a = scipy.linalg.cho_solve(factor, c_xz.T).T
+        bbt = c_xx - self.a @ c_xz.T
+        evals_b, evecs_b = np.linalg.eigh((bbt + bbt.T) / 2)
+        self.b = evecs_b * np.sqrt(np.clip(evals_b, 0.0, None))
+
+    @staticmethod
+    def _stencil(width: int) -> tuple[np.ndarray, np.ndarray]:
+        """Rows back (>= 1) and columns of the stencil points.
+
+        Rows 1 to ``_FULL_ROWS`` back are taken whole; further rows, each ~1.5x further back, keep
+        every (k // 2)-th column; then 5 points across the strip every screen width back. Leaving
+        out any near row (e.g. row 2) biases the structure function low by ~15 % at all scales.
+        """
+        backs = list(range(1, _FULL_ROWS + 1))
+        while backs[-1] < width:
+            backs.append(int(math.ceil(backs[-1] * 1.5)))
+        rows: list[np.ndarray] = []
+        cols: list[np.ndarray] = []
+        for back in backs:
+            spacing = max(1, back // 2)
+            c = np.unique(np.round(np.linspace(0, width - 1, int(math.ceil((width - 1) / spacing)) + 1)))
+            rows.append(np.full(c.size, back, dtype=np.intp))
+            cols.append(c.astype(np.intp))
+        tail_cols = np.round(np.linspace(0, width - 1, 5)).astype(np.intp)
+        for k in range(2, _TAIL_WIDTHS + 1):
+            rows.append(np.full(tail_cols.size, k * width, dtype=np.intp))
+            cols.append(tail_cols)
+        return np.concatenate(rows), np.concatenate(cols)
+
+
+@functools.lru_cache(maxsize=8)
+def _assemat_model(width: int, pitch_m: float, outer_scale_m: float, oversampling: int) -> _AssematModel:
+    """Shared, cached extrusion model (read-only once built): layers and atmospheres of one geometry reuse it."""
+    return _AssematModel(width, pitch_m, outer_scale_m, oversampling)
+
+
+def _fft_screen_rad(n_rows: int, n_cols: int, pixel_m: float, outer_scale_m: float,
+                    rng: np.random.Generator) -> np.ndarray:
+    """Von Karman screen for r0 = 1 m by FFT with 3 levels of subharmonics (Lane et al. 1992).
+
+    Used only to seed the extrusion, which then replaces every row before the pupil sees it.
+    """
+    n = 1 << max(n_rows, n_cols).bit_length()
+    size_m = n * pixel_m
+
+    def psd(fx: np.ndarray, fy: np.ndarray) -> np.ndarray:
+        return 0.023 * (fx**2 + fy**2 + outer_scale_m**-2) ** (-11 / 6)
+
+    freq = np.fft.fftfreq(n, pixel_m)
+    fx, fy = np.meshgrid(freq, freq)
+    amplitude = np.sqrt(psd(fx, fy)) / size_m
+    amplitude[0, 0] = 0.0
+    noise = rng.standard_normal((2, n, n))
+    screen = np.fft.ifft2((noise[0] + 1j * noise[1]) * amplitude).real * n * n
+    screen = screen[:n_rows, :n_cols]
+    y, x = np.mgrid[:n_rows, :n_cols] * pixel_m
+    low = np.zeros_like(screen)
+    for level in range(1, 4):
+        df = 1.0 / (3**level * size_m)
+        for i in (-1, 0, 1):
+            for j in (-1, 0, 1):
+                if i == 0 and j == 0:
+                    continue
+                c = (rng.standard_normal() + 1j * rng.standard_normal()) * np.sqrt(psd(i * df, j * df)) * df
+                low += (c * np.exp(2j * np.pi * (i * df * x + j * df * y))).real
+    return screen + low - low.mean()
+
+
+class _LayerScreen:
+    """One layer's infinite screen: a row buffer, its position and its pupil sampling."""
+
+    def __init__(self, model: _AssematModel, pupil: Pupil, valid_x_px: np.ndarray, valid_y_px: np.ndarray,
+                 direction_deg: float, rng: np.random.Generator) -> None:
+        """Screen for ``model``, sampled at valid pixels ``valid_x_px``, ``valid_y_px`` in screen pixels."""
+        self.model = model
+        self.rng = rng
+        width = model.width
+        self.keep_rows = model.length_rows + 1
+        self.buffer = np.empty((self.keep_rows + _HEADROOM_ROWS, width))
+        self.flat = self.buffer.reshape(-1)
+        self.noise = np.empty((0, width))
+        self.noise_used = 0
+        self.x_px, self.y_px = valid_x_px, valid_y_px
+        # Rows the pupil window spans (any direction), plus the bilinear neighbour; even, so that
+        # pixel centres fall on screen nodes at integer positions.
+        self.extent_rows = model.oversampling * pupil.n_pixels + 2
+        # Seed with an FFT screen, then extrude a full stencil length so every row seen is extruded.
+        self.buffer[: self.keep_rows] = _fft_screen_rad(self.keep_rows, width, model.pitch_m,
+                                                        model.outer_scale_m, rng)
+        self.filled = self.keep_rows
+        self.position = 0.0
+        for _ in range(self.keep_rows):
+            self._add_row()
+        # Window start (float row index of the most downwind pixel), at the newest rows.
+        self.position = float(self.filled - self.extent_rows - 2)
+        m = valid_x_px.size
+        self._r = np.empty(m)
+        self._i = np.empty(m, dtype=np.intp)
+        self._v = [np.empty(m) for _ in range(4)]
+        self._a = np.empty(m)
+        self._b = np.empty(m)
+        self.set_direction(direction_deg)
+
+    def set_direction(self, direction_deg: float) -> None:
+        """Rotate the sampling coordinates: u along the motion, w across it (in pixels)."""
+        theta = math.radians(direction_deg)
+        u = self.x_px * math.cos(theta) + self.y_px * math.sin(theta)
+        w = -self.x_px * math.sin(theta) + self.y_px * math.cos(theta)
+        half = self.extent_rows / 2
+        # Downwind pixels (large u) see older rows; rows grow with time.
+        self.base_rows = np.clip(half - u, 0.0, self.extent_rows - 1.0)
+        cols = np.clip(w + (self.model.width - 1) / 2, 0.0, self.model.width - 1.000001)
+        col0 = np.floor(cols)
+        self.col_frac = cols - col0
+        self.col0 = col0.astype(np.intp)
+
+    def _add_row(self) -> None:
+        """Extrude one row (compacting the buffer first if it is full)."""
+        model, width = self.model, self.model.width
+        if self.filled == self.buffer.shape[0]:
+            drop = self.filled - self.keep_rows
+            self.buffer[: self.keep_rows] = self.buffer[drop: self.filled]
+            self.filled = self.keep_rows
+            self.position -= drop
+        if self.noise_used == self.noise.shape[0]:
+            self.noise = self.rng.standard_normal((_NOISE_BATCH_ROWS, width))
+            self.noise_used = 0
+        start = self.filled * width
+        stencil = self.flat.take(start + model.offsets)
+        row = self.buffer[self.filled]
+        np.dot(model.a, stencil, out=row)
+        row += model.b @ self.noise[self.noise_used]
+        self.noise_used += 1
+        self.filled += 1
+
+    def advance(self, shift_px: float) -> None:
+        """Move the screen by ``shift_px`` pixels along its axis, extruding rows as needed."""
+        self.position += shift_px
+        while self.position + self.extent_rows + 1 > self.filled - 1:
+            self._add_row()
+
+    def sample(self, out: np.ndarray) -> np.ndarray:
+        """Bilinear sample of the screen (rad for r0 = 1 m) at the valid pupil pixels, into ``out``."""
+        r, i, (v00, v01, v10, v11), a, b = self._r, self._i, self._v, self._a, self._b
+        width = self.model.width
+        np.add(self.base_rows, self.position, out=r)
+        np.floor(r, out=a)
+        np.subtract(r, a, out=r)  # row fraction
+        i[...] = a
+        i *= width
+        i += self.col0
+        flat = self.flat
+        flat.take(i, out=v00, mode="clip")
+        flat[1:].take(i, out=v01, mode="clip")
+        flat[width:].take(i, out=v10, mode="clip")
+        flat[width + 1:].take(i, out=v11, mode="clip")
+        fc = self.col_frac
+        np.subtract(v01, v00, out=a)
+        a *= fc
+        a += v00
+        np.subtract(v11, v10, out=b)
+        b *= fc
+        b += v10
+        np.subtract(b, a, out=out)
+        out *= r
+        out += a
+        return out
+
+
+class Atmosphere:
+    """Multi-layer frozen-flow von Karman turbulence, OPD in nm on the pupil grid.
+
+    Args:
+        pupil: the pupil grid; OPD maps have shape ``(n_pixels, n_pixels)``, 0 outside the mask.
+        seeing_arcsec: seeing FWHM in arcsec at 500 nm.
+        outer_scale_m: von Karman outer scale L0 in m.
+        layers: the turbulent layers; their weights (Cn2 fractions) sum to 1.
+        frame_time_s: time one :meth:`step` advances, in s.
+        seed: seed of the random fields; the same seed gives a bit-identical sequence.
+
+    Raises:
+        ConfigError: on a non-positive or non-finite seeing, outer scale or frame time, no layers,
+            negative or non-finite weights, weights not summing to 1 within 1e-6, or a negative wind.
+    """
+
+    def __init__(self, pupil: Pupil, *, seeing_arcsec: float, outer_scale_m: float,
+                 layers: Sequence[TurbulentLayer], frame_time_s: float, seed: int) -> None:
+        if not isinstance(pupil, Pupil):
+            raise ConfigError(f"pupil must be a Pupil, got {type(pupil).__name__}")
+        seeing = _check_seeing(seeing_arcsec)
+        self.outer_scale_m = _check_finite("outer_scale_m", outer_scale_m)
+        if self.outer_scale_m <= 0:
+            raise ConfigError(f"outer_scale_m must be > 0, got {outer_scale_m!r}")
+        self.frame_time_s = _check_finite("frame_time_s", frame_time_s)
+        if self.frame_time_s <= 0:
+            raise ConfigError(f"frame_time_s must be > 0, got {frame_time_s!r}")
+        if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+            raise ConfigError(f"seed must be a non-negative integer, got {seed!r}")
+        layers = tuple(layers)
+        if not layers:
+            raise ConfigError("layers: at least one TurbulentLayer is required, got none")
+        self.layers: list[TurbulentLayer] = []
+        for k, layer in enumerate(layers):
+            if not isinstance(layer, TurbulentLayer):
+                raise ConfigError(f"layers[{k}] must be a TurbulentLayer, got {type(layer).__name__}")
+            altitude = _check_finite(f"layers[{k}] altitude_m", layer.altitude_m)
+            if altitude < 0:
+                raise ConfigError(f"layers[{k}] altitude_m must be >= 0, got {layer.altitude_m!r}")
+            weight = _check_finite(f"layers[{k}] weight", layer.weight)
+            if weight < 0:
+                raise ConfigError(f"layers[{k}] weight must be >= 0, got {layer.weight!r}")
+            _check_wind(f"layers[{k}]", layer.wind_speed_m_s, layer.wind_direction_deg)
+            self.layers.append(layer)
+        total = math.fsum(layer.weight for layer in self.layers)
+        if abs(total - 1.0) > 1e-6:
+            raise ConfigError(f"layers: weights must sum to 1 within 1e-6, got {total!r}")
+
+        self.pupil = pupil
+        self.frame = 0
+        n = pupil.n_pixels
+        oversampling = max(1, math.ceil(pupil.pixel_scale_m / MAX_SCREEN_PITCH_M - 1e-9))
+        pitch_m = pupil.pixel_scale_m / oversampling
+        self._pitch_m = pitch_m
+        x_px = pupil.x_m[pupil.mask] / pitch_m
+        y_px = pupil.y_m[pupil.mask] / pitch_m
+        # Odd width: the strip's centre column is a node, like the pupil centre line.
+        width = oversampling * n + _STRIP_MARGIN
+        model = _assemat_model(width + 1 - width % 2, pitch_m, self.outer_scale_m, oversampling)
+        streams = np.random.SeedSequence(int(seed)).spawn(len(self.layers))
+        self._screens = [
+            _LayerScreen(model, pupil, x_px, y_px, layer.wind_direction_deg, np.random.Generator(np.random.PCG64(s)))
+            for layer, s in zip(self.layers, streams)
+        ]
+        self._sum = np.empty(x_px.size)
+        self._tmp = np.empty(x_px.size)
+        self.set_seeing(seeing)
+
+    @property
+    def seeing_arcsec(self) -> float:
+        """Current seeing FWHM in arcsec at 500 nm."""
+        return self._seeing_arcsec
+
+    @property
+    def r0_m(self) -> float:
+        """Fried parameter in m at 500 nm of the whole atmosphere."""
+        return self._r0_m
+
+    @property
+    def layer_r0_m(self) -> tuple[float, ...]:
+        """Fried parameter in m at 500 nm of each layer, ``r0 * weight^(-3/5)`` (inf for weight 0)."""
+        return tuple(self._r0_m * layer.weight ** -0.6 if layer.weight > 0 else math.inf for layer in self.layers)
+
+    def set_seeing(self, seeing_arcsec: float) -> None:
+        """Change the seeing live: every layer's OPD is rescaled by ``(r0_new / r0_old)^(-5/6)``.
+
+        The random fields are untouched, so the change is a pure scaling at the current frame.
+        """
+        self._seeing_arcsec = _check_seeing(seeing_arcsec)
+        self._r0_m = r0_from_seeing(self._seeing_arcsec)
+        nm_per_rad = float(rad_to_nm(1.0))
+        # Phase for r0 = 1 m scales as r0^(-5/6); r0_layer^(-5/6) = r0^(-5/6) weight^(1/2).
+        self._gain_nm = [nm_per_rad * self._r0_m ** (-5 / 6) * math.sqrt(layer.weight) for layer in self.layers]
+        self._opd = self._compute()
+
+    def set_wind(self, layer_index: int, speed_m_s: float, direction_deg: float) -> None:
+        """Change one layer's wind live.
+
+        A speed change is continuous (the screen keeps its position); a direction change rotates
+        that layer's screen about the pupil centre, a jump in the OPD at that frame only.
+        """
+        if isinstance(layer_index, bool) or not isinstance(layer_index, (int, np.integer)) \
+                or not 0 <= layer_index < len(self.layers):
+            raise ConfigError(f"layer_index must be an integer in [0, {len(self.layers)}), got {layer_index!r}")
+        speed, direction = _check_wind(f"layers[{layer_index}]", speed_m_s, direction_deg)
+        old = self.layers[layer_index]
+        self.layers[layer_index] = TurbulentLayer(old.altitude_m, old.weight, speed, direction)
+        if direction != old.wind_direction_deg:
+            self._screens[layer_index].set_direction(direction)
+            self._opd = self._compute()
+
+    def step(self) -> np.ndarray:
+        """Advance one ``frame_time_s`` and return the OPD map in nm, shape (n_pixels, n_pixels).
+
+        The map is a new array (0 outside the pupil mask), safe to keep.
+        """
+        scale = self.frame_time_s / self._pitch_m
+        for layer, screen in zip(self.layers, self._screens):
+            screen.advance(layer.wind_speed_m_s * scale)
+        self.frame += 1
+        self._opd = self._compute()
+        return self.opd_nm()
+
+    def opd_nm(self) -> np.ndarray:
+        """Current OPD map in nm without advancing (a new array, 0 outside the pupil mask)."""
+        opd = np.zeros(self.pupil.mask.shape)
+        opd[self.pupil.mask] = self._opd
+        return opd
+
+    def _compute(self) -> np.ndarray:
+        """Sum of the layers at the valid pixels, in nm."""
+        total = self._sum
+        total[...] = 0.0
+        for gain, screen in zip(self._gain_nm, self._screens):
+            if gain == 0.0:
+                continue
+            screen.sample(self._tmp)
+            self._tmp *= gain
+            total += self._tmp
+        return total

@@ -1,0 +1,102 @@
+"""Karhunen-Loeve modes of the ASM: orthonormal on the pupil, ordered by turbulence variance.
+
+The KL modes are the mirror shapes that diagonalise the von Karman phase covariance restricted to what
+the ASM can make. Construction (the standard one for a deformable mirror):
+
+1. the influence functions H (pupil pixels x actuators) span the mirror space; piston is removed;
+2. the geometric covariance G = H^T H / n_pix is diagonalised to whiten the actuator space;
+3. the turbulence covariance projected on the mirror space, in whitened coordinates, is diagonalised:
+   its eigenvectors are the KL modes, its eigenvalues their variances (nm^2 of OPD).
+
+Modal coefficients are in nm rms of OPD: mode k's OPD map has unit rms over the pupil, so an OPD
+``phi`` on the pupil has coefficients ``a = modes_opd.T @ phi / n_pix`` (the projection) and
+``phi ~ modes_opd @ a``. The modes-to-commands matrix M gives actuator positions (surface nm) for
+modal coefficients (OPD nm): ``positions = M @ a``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from soul_ao.errors import ConfigError
+from soul_ao.physics.asm import AdaptiveSecondary
+from soul_ao.physics.von_karman import phase_covariance_rad2, rad_to_nm
+
+
+def pupil_opd_covariance_nm2(pupil, r0_m: float, outer_scale_m: float) -> np.ndarray:
+    """Von Karman OPD covariance (nm^2) between all valid pupil pixels, via the unique pixel offsets."""
+    n = pupil.n_pixels
+    rows, cols = np.nonzero(pupil.mask)
+    offsets = np.arange(-(n - 1), n) * pupil.pixel_scale_m
+    separation = np.hypot(offsets[:, None], offsets[None, :])
+    table = rad_to_nm(1.0) ** 2 * phase_covariance_rad2(separation, r0_m, outer_scale_m)
+    return table[rows[:, None] - rows[None, :] + n - 1, cols[:, None] - cols[None, :] + n - 1]
+
+
+@dataclass(frozen=True)
+class ModalBasis:
+    """KL modes of the mirror.
+
+    Attributes:
+        modes_opd: (n_valid_pixels, n_modes) OPD of each mode on the pupil, unit rms.
+        modes_to_commands: M, (n_actuators, n_modes) surface positions in nm per nm rms of OPD.
+        variance_nm2: (n_modes,) turbulence variance of each mode (for the r0, L0 of the build).
+    """
+
+    modes_opd: np.ndarray
+    modes_to_commands: np.ndarray
+    variance_nm2: np.ndarray
+
+    @property
+    def n_modes(self) -> int:
+        return self.modes_opd.shape[1]
+
+    def project(self, opd_vector_nm: np.ndarray) -> np.ndarray:
+        """Modal coefficients (nm rms) of an OPD given on the valid pupil pixels."""
+        return self.modes_opd.T @ opd_vector_nm / self.modes_opd.shape[0]
+
+    def opd(self, coefficients_nm: np.ndarray) -> np.ndarray:
+        """OPD on the valid pupil pixels of the given modal coefficients."""
+        return self.modes_opd @ coefficients_nm
+
+
+def build_kl_basis(asm: AdaptiveSecondary, n_modes: int, *, r0_m: float, outer_scale_m: float,
+                   conditioning: float = 1e-3) -> ModalBasis:
+    """KL basis of ``n_modes`` modes (piston excluded) for von Karman turbulence of r0, L0.
+
+    Args:
+        asm: the mirror; its influence functions define the space of shapes.
+        n_modes: modes to keep, at most the number of well-conditioned mirror shapes minus piston.
+        conditioning: mirror shapes whose geometric eigenvalue falls below this fraction of the largest
+            are dropped (actuators that barely touch the pupil).
+    """
+    opd_per_position = 2.0 * asm.influence            # OPD nm per nm of surface position
+    n_pix = opd_per_position.shape[0]
+    geometric = opd_per_position.T @ opd_per_position / n_pix
+    eigval, eigvec = np.linalg.eigh(geometric)
+    keep = eigval > conditioning * eigval.max()
+    # whitening: shapes W = H U S^-1/2 have unit rms and are mutually orthogonal on the pupil
+    to_positions = eigvec[:, keep] / np.sqrt(eigval[keep])
+    shapes = opd_per_position @ to_positions          # (n_pix, n_shapes), orthonormal / n_pix
+    # remove piston: project it out and re-orthonormalise
+    piston = shapes.mean(axis=0)                      # piston content of each shape
+    _, _, vt = np.linalg.svd(piston[None, :])
+    no_piston = vt[1:].T                              # basis of the piston-free subspace
+    shapes = shapes @ no_piston
+    to_positions = to_positions @ no_piston
+    if n_modes > shapes.shape[1]:
+        raise ConfigError(f"modes.n_modes: the mirror makes only {shapes.shape[1]} well-conditioned "
+                          f"piston-free modes, {n_modes} requested")
+    covariance = pupil_opd_covariance_nm2(asm.pupil, r0_m, outer_scale_m)
+    modal_cov = shapes.T @ (covariance @ shapes) / n_pix**2
+    variance, rotation = np.linalg.eigh(modal_cov)
+    order = np.argsort(variance)[::-1][:n_modes]
+    rotation = rotation[:, order]
+    modes_opd = shapes @ rotation
+    # Fix each mode's sign for reproducibility: largest |value| positive.
+    sign = np.sign(modes_opd[np.abs(modes_opd).argmax(axis=0), np.arange(n_modes)])
+    modes_opd *= sign
+    modes_to_commands = to_positions @ rotation * sign
+    return ModalBasis(modes_opd=modes_opd, modes_to_commands=modes_to_commands, variance_nm2=variance[order])

@@ -1,0 +1,241 @@
+"""The assembled SOUL system: every loop stage built from one configuration, calibration cached.
+
+Both the in-process lock-step loop (:mod:`soul_ao.physics.loop`) and the ROS 2 nodes build their
+stages here, so that the physics is written once. Building is deterministic for a configuration.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from soul_ao.config import SoulConfig
+from soul_ao.errors import ConfigError, ShapeError
+from soul_ao.physics.asm import AdaptiveSecondary, LimitReport, apply_limits
+from soul_ao.physics.atmosphere import Atmosphere, TurbulentLayer
+from soul_ao.physics.calibration import CalibrationCache, interaction_matrix, reconstructor
+from soul_ao.physics.controller import ModalController, make_profile
+from soul_ao.physics.detector import EMCCD, photons_per_frame
+from soul_ao.physics.linear_wfs import LinearWFS
+from soul_ao.physics.modal_basis import ModalBasis, build_kl_basis
+from soul_ao.physics.pupil import Pupil
+from soul_ao.physics.pyramid import PyramidWFS
+from soul_ao.physics.science import SCIENCE_BANDS_NM, ScienceCamera
+from soul_ao.physics.shack_hartmann import ShackHartmannWFS
+from soul_ao.physics.von_karman import r0_from_seeing
+
+log = logging.getLogger(__name__)
+
+MODAL_PUPIL_PIXELS = 80      # the KL basis is computed on this grid, then evaluated on the loop's grid
+
+
+def make_pupil(config: SoulConfig) -> Pupil:
+    return Pupil(config.telescope.diameter_m, config.telescope.obscuration, config.pupil_pixels)
+
+
+def make_atmosphere(config: SoulConfig, pupil: Pupil) -> Atmosphere:
+    atm = config.atmosphere
+    layers = [TurbulentLayer(l.altitude_m, l.weight, l.wind_speed_m_s, l.wind_direction_deg) for l in atm.layers]
+    return Atmosphere(pupil, seeing_arcsec=atm.seeing_arcsec, outer_scale_m=atm.outer_scale_m, layers=layers,
+                      frame_time_s=config.loop.frame_time_s, seed=config.seed)
+
+
+def make_asm(config: SoulConfig, pupil: Pupil) -> AdaptiveSecondary:
+    a = config.asm
+    return AdaptiveSecondary(pupil, n_actuators=a.n_actuators, coupling=a.coupling,
+                             stroke_limit_nm=a.stroke_limit_nm, force_limit_n=a.force_limit_n)
+
+
+def make_detector(config: SoulConfig) -> EMCCD:
+    d, t = config.detector, config.loop.frame_time_s
+    return EMCCD(read_noise_e=d.read_noise_e, excess_noise=d.excess_noise,
+                 dark_e_per_pixel_frame=d.dark_e_per_pixel_s * t,
+                 background_photons_per_pixel_frame=d.background_photons_per_pixel_s * t)
+
+
+def make_pyramid(config: SoulConfig, pupil: Pupil) -> PyramidWFS:
+    w = config.wfs
+    return PyramidWFS(pupil, n_subapertures=w.n_subapertures, pupil_separation_subap=w.pupil_separation_subap,
+                      detector_pixels=w.detector_pixels, modulation_lambda_over_d=w.modulation_lambda_over_d,
+                      modulation_points=w.modulation_points, wavelength_nm=w.wavelength_nm)
+
+
+def wfs_photons_per_frame(config: SoulConfig, pupil: Pupil, magnitude_r: float | None = None) -> float:
+    """Photons reaching the WFS detector in one frame from the guide star."""
+    g, w = config.guide_star, config.wfs
+    return photons_per_frame(g.magnitude_r if magnitude_r is None else magnitude_r,
+                             zero_point_photons_s_m2_nm=g.zero_point_photons_s_m2_nm, bandwidth_nm=w.bandwidth_nm,
+                             area_m2=pupil.area_m2, throughput=w.throughput, frame_time_s=config.loop.frame_time_s)
+
+
+def load_basis(config: SoulConfig, asm: AdaptiveSecondary, cache: CalibrationCache) -> ModalBasis:
+    """KL basis for the configuration, built on an 80-pixel grid and evaluated on the loop's grid."""
+    modal_pupil = Pupil(config.telescope.diameter_m, config.telescope.obscuration,
+                        min(MODAL_PUPIL_PIXELS, config.pupil_pixels))
+    r0 = r0_from_seeing(config.atmosphere.seeing_arcsec)
+    description = {"what": "kl_basis", "telescope": config.to_dict()["telescope"], "asm": config.to_dict()["asm"],
+                   "n_modes": config.modes.n_modes, "outer_scale_m": config.atmosphere.outer_scale_m,
+                   "modal_pupil": modal_pupil.n_pixels}
+
+    def build() -> dict[str, np.ndarray]:
+        log.info("building the KL basis (%d modes)", config.modes.n_modes)
+        modal_asm = make_asm(config, modal_pupil)
+        basis = build_kl_basis(modal_asm, config.modes.n_modes, r0_m=1.0, outer_scale_m=config.atmosphere.outer_scale_m)
+        return {"modes_to_commands": basis.modes_to_commands, "variance_nm2_r0_1m": basis.variance_nm2}
+
+    n = config.modes.n_modes
+    arrays = cache.get_or_build("kl_basis", description, build,
+                                {"modes_to_commands": (asm.n_actuators, n), "variance_nm2_r0_1m": (n,)})
+    m2c = arrays["modes_to_commands"]
+    modes_opd = 2.0 * asm.influence @ m2c
+    # Re-orthonormalise on the loop's grid (Cholesky keeps the modes' order and nesting).
+    gram = modes_opd.T @ modes_opd / pupil_size(asm)
+    lower = np.linalg.cholesky(gram)
+    correction = np.linalg.inv(lower).T
+    return ModalBasis(modes_opd=modes_opd @ correction, modes_to_commands=m2c @ correction,
+                      variance_nm2=arrays["variance_nm2_r0_1m"] * r0 ** (-5 / 3))
+
+
+def pupil_size(asm: AdaptiveSecondary) -> int:
+    return asm.pupil.n_valid
+
+
+class WavefrontSensing:
+    """The configured WFS (+ detector): residual of turbulence and mirror in, slopes out.
+
+    Models: ``pyramid`` (diffractive, EMCCD noise), ``shack_hartmann`` (geometric, noiseless), ``fast``
+    (linear model of the pyramid, :class:`LinearWFS`).
+    """
+
+    def __init__(self, config: SoulConfig, pupil: Pupil, asm: AdaptiveSecondary, basis: ModalBasis,
+                 cache: CalibrationCache) -> None:
+        self.config, self.pupil, self.asm, self.basis = config, pupil, asm, basis
+        self.model = config.wfs.model
+        self.detector = make_detector(config)
+        self.photons = wfs_photons_per_frame(config, pupil)
+        self.last_frame: np.ndarray | None = None
+        if self.model == "shack_hartmann":
+            if config.wfs.pixels_per_subaperture < 4:
+                raise ConfigError("wfs.pixels_per_subaperture: the geometric Shack-Hartmann needs >= 4 "
+                                  "phase samples per sub-aperture to show aliasing")
+            self.shack_hartmann = ShackHartmannWFS(pupil, n_subapertures=config.wfs.n_subapertures)
+            sense = self.shack_hartmann.measure
+        else:
+            self.pyramid = make_pyramid(config, pupil)
+            sense = lambda opd: self.pyramid.measure(opd, self.photons)  # noqa: E731 - noiseless
+        description = {"what": "interaction", "model": "sh" if self.model == "shack_hartmann" else "pyramid",
+                       **{k: config.to_dict()[k] for k in ("telescope", "wfs", "asm")},
+                       "n_modes": config.modes.n_modes, "outer_scale_m": config.atmosphere.outer_scale_m,
+                       "amplitude_nm": config.calibration.amplitude_nm}
+        description["wfs"] = {k: v for k, v in description["wfs"].items() if k != "model"}
+        n_slopes = len(sense(np.zeros(pupil.mask.shape)))
+        arrays = cache.get_or_build(
+            "interaction", description,
+            lambda: {"interaction": interaction_matrix(sense, basis, pupil, config.calibration.amplitude_nm)},
+            {"interaction": (n_slopes, basis.n_modes)})
+        self.interaction = arrays["interaction"]
+        # Mirror positions -> modal coefficients of the OPD they make (exact projection).
+        self.positions_to_modes = basis.modes_opd.T @ (2.0 * asm.influence) / pupil.n_valid
+        if self.model == "fast":
+            self.linear = LinearWFS(self.interaction, self.flat_slope_noise_std())
+
+    @property
+    def n_slopes(self) -> int:
+        return self.interaction.shape[0]
+
+    def flat_slope_noise_std(self, magnitude_r: float | None = None) -> np.ndarray:
+        """Per-slope noise rms of the pyramid on a flat wavefront, eqs. (1)-(3)."""
+        photons = self.photons if magnitude_r is None else wfs_photons_per_frame(self.config, self.pupil, magnitude_r)
+        flat = self.pyramid.intensity(np.zeros(self.pupil.mask.shape), photons)
+        return np.sqrt(self.pyramid.slope_noise_variance(flat, self.detector))
+
+    def set_magnitude(self, magnitude_r: float) -> None:
+        """A new guide-star magnitude: flux and (fast model) noise follow."""
+        self.photons = wfs_photons_per_frame(self.config, self.pupil, magnitude_r)
+        if self.model == "fast":
+            self.linear.set_noise(self.flat_slope_noise_std(magnitude_r))
+
+    def residual_modes(self, turbulence_modes_nm: np.ndarray, positions_nm: np.ndarray) -> np.ndarray:
+        """Modal coefficients of turbulence minus mirror."""
+        return turbulence_modes_nm - self.positions_to_modes @ positions_nm
+
+    def measure(self, turbulence_opd_map_nm: np.ndarray, positions_nm: np.ndarray, rng: np.random.Generator,
+                residual_modes_nm: np.ndarray | None = None) -> np.ndarray:
+        """Slopes of the residual (turbulence OPD map minus the mirror's OPD).
+
+        The fast model works on the residual's modal coefficients: pass them if already computed.
+        """
+        if turbulence_opd_map_nm.shape != self.pupil.mask.shape:
+            raise ShapeError(f"turbulence OPD map: expected shape {self.pupil.mask.shape}, "
+                             f"got {turbulence_opd_map_nm.shape}")
+        if self.model == "fast":
+            if residual_modes_nm is None:
+                turbulence_modes = self.basis.project(turbulence_opd_map_nm[self.pupil.mask])
+                residual_modes_nm = self.residual_modes(turbulence_modes, positions_nm)
+            return self.linear.measure_modes(residual_modes_nm, rng)
+        residual = turbulence_opd_map_nm - self.asm.opd_map_nm(positions_nm)
+        if self.model == "shack_hartmann":
+            return self.shack_hartmann.measure(residual)
+        frame = self.pyramid.intensity(residual, self.photons)
+        self.last_frame = self.detector.read(frame, rng)
+        return self.pyramid.slopes(self.last_frame)
+
+
+class MirrorStage:
+    """The ASM as the loop sees it: commands in, limited positions out ``delay_frames`` later."""
+
+    def __init__(self, config: SoulConfig, asm: AdaptiveSecondary) -> None:
+        self.asm = asm
+        self.limit_action = config.asm.limit_action
+        self.stiffness_inverse = np.linalg.inv(asm.stiffness_n_per_m)
+        self.opened_at_frame: int | None = None
+
+    def apply(self, frame: int, commands_nm: np.ndarray) -> LimitReport:
+        """Limit a command; with ``limit_action: open_loop`` a violation flattens the mirror instead."""
+        report = apply_limits(self.asm, commands_nm, self.stiffness_inverse)
+        if report.violated and self.limit_action == "open_loop":
+            if self.opened_at_frame is None:
+                self.opened_at_frame = frame
+                log.warning("ASM limit exceeded at frame %d (%d stroke, %d force): loop opened, mirror flattened",
+                            frame, report.n_stroke_clipped, report.n_force_clipped)
+            zeros = np.zeros(self.asm.n_actuators)
+            return LimitReport(zeros, zeros.copy(), report.n_stroke_clipped, report.n_force_clipped)
+        return report
+
+
+def make_controller(config: SoulConfig, basis: ModalBasis, interaction: np.ndarray) -> ModalController:
+    """SOUL's RTC on the configured profile; B inverts the first n_controlled modes of D."""
+    c = config.controller
+    n = c.n_controlled
+    gain, forgetting = make_profile(c.profile, n, gain=c.gain) if c.profile not in ("soul_groups",) \
+        else make_profile(c.profile, n)
+    return ModalController(reconstructor(interaction, n), basis.modes_to_commands[:, :n], gain, forgetting,
+                           delay_frames=config.loop.delay_frames)
+
+
+def make_science(config: SoulConfig, pupil: Pupil) -> ScienceCamera:
+    return ScienceCamera(pupil, wavelength_nm=SCIENCE_BANDS_NM[config.science.band])
+
+
+@dataclass
+class SoulSystem:
+    """Every stage of the loop for one configuration."""
+
+    config: SoulConfig
+    pupil: Pupil
+    asm: AdaptiveSecondary
+    basis: ModalBasis
+    wfs: WavefrontSensing
+    mirror: MirrorStage
+    cache: CalibrationCache = field(repr=False)
+
+    @classmethod
+    def build(cls, config: SoulConfig, cache: CalibrationCache | None = None) -> "SoulSystem":
+        cache = cache or CalibrationCache(config.calibration.cache_dir or None)
+        pupil = make_pupil(config)
+        asm = make_asm(config, pupil)
+        basis = load_basis(config, asm, cache)
+        wfs = WavefrontSensing(config, pupil, asm, basis, cache)
+        return cls(config, pupil, asm, basis, wfs, MirrorStage(config, asm), cache)

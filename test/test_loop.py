@@ -1,0 +1,88 @@
+"""The SOUL loop in one process: closed-loop physics, determinism, delay, the paper's faint-star finding."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from soul_ao.config import load_config
+from soul_ao.physics.controller import make_profile
+from soul_ao.physics.loop import LockstepLoop
+from soul_ao.physics.science import marechal_strehl
+from soul_ao.system import SoulSystem, make_controller
+
+
+@pytest.fixture(scope="module")
+def bright(cache):
+    """The default configuration: R = 9, 0.8 arcsec, 1 kHz, fast WFS model, 500 controlled modes."""
+    return SoulSystem.build(load_config(), cache)
+
+
+def run(system, frames, discard, controller=None):
+    loop = LockstepLoop(system, controller, discard_frames=discard)
+    return loop, loop.run(frames)
+
+
+def test_bright_star_closes_the_loop(bright):
+    """With R = 9 the H-band SR is high, and bounded by the mirror's fitting error.
+
+    The mirror cannot make shapes beyond its 600 KL modes; that fitting error alone (~125 nm rms
+    here) limits H-band SR to ~0.8 (Marechal), so the closed-loop SR must fall between 0.6 and that
+    bound, while the open loop's SR is below 1%.
+    """
+    loop, summary = run(bright, 600, 200)
+    fitting_rms = np.sqrt(loop.stats.fitting_sq_nm2 / loop.stats.frames)
+    bound = marechal_strehl(fitting_rms, 1650.0)
+    assert 0.6 < summary.long_exposure_strehl <= bound * 1.05
+    assert summary.marechal_strehl == pytest.approx(summary.long_exposure_strehl, abs=0.08)
+    turbulence_rms = np.sqrt(loop.stats.turbulence_sq_nm2.sum() / loop.stats.frames)
+    assert marechal_strehl(turbulence_rms, 1650.0) < 0.01          # open loop
+    # low orders are corrected best: tip-tilt residual far below its turbulence
+    assert summary.mode_range_rms_nm["1-2"] < 0.05 * np.sqrt(loop.stats.turbulence_sq_nm2[:2].sum() / loop.stats.frames)
+
+
+def test_same_seed_same_run_bit_for_bit(bright):
+    a = LockstepLoop(bright)
+    b = LockstepLoop(bright)
+    for _ in range(30):
+        ra, rb = a.step(), b.step()
+    assert np.array_equal(ra.slopes, rb.slopes) and np.array_equal(ra.commands_nm, rb.commands_nm)
+    other = SoulSystem.build(load_config(overrides=["seed=2"]), bright.cache)
+    c = LockstepLoop(other)
+    for _ in range(30):
+        rc = c.step()
+    assert not np.array_equal(ra.turbulence_opd_nm, rc.turbulence_opd_nm)
+
+
+def test_loop_delay_is_exactly_the_configured_frames(bright):
+    """x(k) = c(k - d): the mirror shape seen at frame k is the command computed d frames earlier."""
+    loop = LockstepLoop(bright)
+    results = [loop.step() for _ in range(12)]
+    d = bright.config.loop.delay_frames
+    assert d == 2
+    for k in range(d):
+        assert not results[k].positions_nm.any()
+    for k in range(d, 12):
+        assert np.array_equal(results[k].positions_nm, results[k - d].applied_positions_nm)
+
+
+def test_faint_star_leaky_integrator_beats_pure_integrator(cache):
+    """The paper's finding (Sec. 4, Table 1, Fig. 7): on a faint star the leaky integrator corrects high
+    orders at least as well as the pure integrator and needs less actuator force (less power)."""
+    config = load_config(overrides=["guide_star.magnitude_r=13.5", "loop.frame_rate_hz=500.0",
+                                    "controller.gain=0.3"])      # a Table 1 case: R 13.5, 500 Hz, 500 modes
+    system = SoulSystem.build(config, cache)
+    n = config.controller.n_controlled
+    pure = make_controller(config, system.basis, system.wfs.interaction)
+    pure.set_gains(*make_profile("integrator", n, gain=0.3))
+    leaky = make_controller(config, system.basis, system.wfs.interaction)        # commissioning profile
+    assert leaky.forgetting_factor[-1] < 1.0 and np.all(pure.forgetting_factor == 1.0)
+    pure_loop, pure_summary = run(system, 1500, 300, pure)
+    leaky_loop, leaky_summary = run(system, 1500, 300, leaky)
+    high = slice(300, 500)
+    pure_high = pure_loop.stats.residual_sq_nm2[high].sum()
+    leaky_high = leaky_loop.stats.residual_sq_nm2[high].sum()
+    # Same seed for both runs: same turbulence and noise, a paired comparison.
+    assert leaky_high < pure_high
+    assert leaky_summary.force_rms_n < 0.97 * pure_summary.force_rms_n       # measured: -5% rms, -10% power
+    assert leaky_summary.long_exposure_strehl >= pure_summary.long_exposure_strehl
