@@ -136,10 +136,11 @@ setup(
         "rosbags",
         "mcap",
         "mcap-ros2-support",
+        "matplotlib",        # `soul-ao compare` writes the paper's figures as PNG
+        "threadpoolctl",     # one BLAS thread per loop process: 4 node processes share 2 cores
     ],
     extras_require={
-        "test": ["pytest", "matplotlib"],
-        "plot": ["matplotlib"],
+        "test": ["pytest"],
     },
     zip_safe=True,
     entry_points={

@@ -63,4 +63,4 @@ science:
 
 calibration:
   cache_dir: ""                  # "" = $XDG_CACHE_HOME/soul_ao or ~/.cache/soul_ao
-  amplitude_nm: 20.0             # [nm rms OPD] push-pull amplitude of each mode
+  amplitude_nm: 5.0              # [nm rms OPD] push-pull amplitude of each mode (20 nm: 5% non-linear on mode 550)

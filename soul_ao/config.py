@@ -181,7 +181,7 @@ class ScienceConfig:
 @dataclass(frozen=True)
 class CalibrationConfig:
     cache_dir: str = ""
-    amplitude_nm: float = 20.0
+    amplitude_nm: float = 5.0
 
     def check(self) -> None:
         _require(self.amplitude_nm > 0, "calibration.amplitude_nm", "must be > 0 nm")

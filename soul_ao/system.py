@@ -1,6 +1,6 @@
 """The assembled SOUL system: every loop stage built from one configuration, calibration cached.
 
-Both the in-process lock-step loop (:mod:`soul_ao.physics.loop`) and the ROS 2 nodes build their
+Both the in-process lock-step loop (:mod:`soul_ao.loop`) and the ROS 2 nodes build their
 stages here, so that the physics is written once. Building is deterministic for a configuration.
 """
 
@@ -95,7 +95,8 @@ def load_basis(config: SoulConfig, asm: AdaptiveSecondary, cache: CalibrationCac
     lower = np.linalg.cholesky(gram)
     correction = np.linalg.inv(lower).T
     return ModalBasis(modes_opd=modes_opd @ correction, modes_to_commands=m2c @ correction,
-                      variance_nm2=arrays["variance_nm2_r0_1m"] * r0 ** (-5 / 3))
+                      variance_nm2=arrays["variance_nm2_r0_1m"] * r0 ** (-5 / 3),
+                      opd_per_position=2.0 * asm.influence)
 
 
 def pupil_size(asm: AdaptiveSecondary) -> int:
@@ -137,7 +138,8 @@ class WavefrontSensing:
             {"interaction": (n_slopes, basis.n_modes)})
         self.interaction = arrays["interaction"]
         # Mirror positions -> modal coefficients of the OPD they make (exact projection).
-        self.positions_to_modes = basis.modes_opd.T @ (2.0 * asm.influence) / pupil.n_valid
+        self.positions_to_modes = np.ascontiguousarray(
+            basis.modes_opd.T @ (2.0 * asm.influence) / pupil.n_valid, dtype=np.float32)
         if self.model == "fast":
             self.linear = LinearWFS(self.interaction, self.flat_slope_noise_std())
 
@@ -159,7 +161,7 @@ class WavefrontSensing:
 
     def residual_modes(self, turbulence_modes_nm: np.ndarray, positions_nm: np.ndarray) -> np.ndarray:
         """Modal coefficients of turbulence minus mirror."""
-        return turbulence_modes_nm - self.positions_to_modes @ positions_nm
+        return turbulence_modes_nm - self.positions_to_modes @ np.asarray(positions_nm, dtype=np.float32)
 
     def measure(self, turbulence_opd_map_nm: np.ndarray, positions_nm: np.ndarray, rng: np.random.Generator,
                 residual_modes_nm: np.ndarray | None = None) -> np.ndarray:

@@ -6,6 +6,9 @@ import pytest
 
 from soul_ao.config import load_config
 from soul_ao.physics.calibration import CalibrationCache
+from soul_ao.threads import limit_blas_threads
+
+limit_blas_threads()      # as the loop processes run: one BLAS thread (bit-identical comparisons)
 
 
 @pytest.fixture(scope="session")

@@ -7,7 +7,7 @@ import pytest
 
 from soul_ao.config import load_config
 from soul_ao.physics.controller import make_profile
-from soul_ao.physics.loop import LockstepLoop
+from soul_ao.loop import LockstepLoop
 from soul_ao.physics.science import marechal_strehl
 from soul_ao.system import SoulSystem, make_controller
 
@@ -46,12 +46,13 @@ def test_same_seed_same_run_bit_for_bit(bright):
     b = LockstepLoop(bright)
     for _ in range(30):
         ra, rb = a.step(), b.step()
-    assert np.array_equal(ra.slopes, rb.slopes) and np.array_equal(ra.commands_nm, rb.commands_nm)
+    assert np.array_equal(ra.wfs.slopes, rb.wfs.slopes)
+    assert np.array_equal(ra.controller.commands_nm, rb.controller.commands_nm)
     other = SoulSystem.build(load_config(overrides=["seed=2"]), bright.cache)
     c = LockstepLoop(other)
     for _ in range(30):
         rc = c.step()
-    assert not np.array_equal(ra.turbulence_opd_nm, rc.turbulence_opd_nm)
+    assert not np.array_equal(ra.turbulence.opd_nm, rc.turbulence.opd_nm)
 
 
 def test_loop_delay_is_exactly_the_configured_frames(bright):
@@ -61,9 +62,11 @@ def test_loop_delay_is_exactly_the_configured_frames(bright):
     d = bright.config.loop.delay_frames
     assert d == 2
     for k in range(d):
-        assert not results[k].positions_nm.any()
+        assert not results[k].mirror.positions_nm.any()
     for k in range(d, 12):
-        assert np.array_equal(results[k].positions_nm, results[k - d].applied_positions_nm)
+        assert results[k].mirror.frame == k
+        assert np.array_equal(results[k].mirror.positions_nm, results[k - d].applied.positions_nm)
+        assert results[k].mirror.positions_nm.any()
 
 
 def test_faint_star_leaky_integrator_beats_pure_integrator(cache):

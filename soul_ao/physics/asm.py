@@ -24,6 +24,7 @@ from soul_ao.errors import ConfigError, check_vector
 from soul_ao.physics.pupil import Pupil
 
 N_RINGS = 14
+INFLUENCE_CUTOFF = 23.0           # influence functions are zero beyond exp(-23) = 1e-10 of their peak
 SHELL_DIAMETER_M = 0.911            # LBT672 thin shell
 SHELL_THICKNESS_M = 1.6e-3
 ZERODUR_YOUNG_PA = 90.3e9
@@ -66,6 +67,8 @@ class AdaptiveSecondary:
     y_m: np.ndarray = field(init=False, repr=False)
     influence: np.ndarray = field(init=False, repr=False)
     stiffness_n_per_m: np.ndarray = field(init=False, repr=False)
+    _stiffness32: np.ndarray = field(init=False, repr=False)
+    _influence32: np.ndarray = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         if not 0 < self.coupling < 1:
@@ -76,8 +79,13 @@ class AdaptiveSecondary:
         alpha_per_m2 = np.log(1 / self.coupling) / pitch_m**2
         px, py = self.pupil.x_m[self.pupil.mask], self.pupil.y_m[self.pupil.mask]
         d2 = (px[:, None] - self.x_m[None, :]) ** 2 + (py[:, None] - self.y_m[None, :]) ** 2
-        self.influence = np.exp(-alpha_per_m2 * d2)
-        self.stiffness_n_per_m = self._bending_stiffness(alpha_per_m2)
+        # Truncated where negligible: the far tails would be denormal numbers, slow in every MVM.
+        self.influence = np.where(d2 * alpha_per_m2 < INFLUENCE_CUTOFF, np.exp(-alpha_per_m2 * d2), 0.0)
+        stiffness = self._bending_stiffness(alpha_per_m2)
+        stiffness[np.abs(stiffness) < 1e-9 * np.abs(stiffness).max()] = 0.0
+        self.stiffness_n_per_m = stiffness
+        self._stiffness32 = self.stiffness_n_per_m.astype(np.float32)     # hot-path copies (float32 MVMs)
+        self._influence32 = self.influence.astype(np.float32)
 
     @property
     def pitch_m(self) -> float:
@@ -101,7 +109,8 @@ class AdaptiveSecondary:
 
     def surface_nm(self, positions_nm: np.ndarray) -> np.ndarray:
         """Mirror surface on the valid pupil pixels in nm."""
-        return self.influence @ check_vector("actuator positions", positions_nm, self.n_actuators)
+        positions = check_vector("actuator positions", positions_nm, self.n_actuators)
+        return (self._influence32 @ positions.astype(np.float32)).astype(np.float64)
 
     def opd_map_nm(self, positions_nm: np.ndarray) -> np.ndarray:
         """OPD map the WFS sees (twice the surface), shape of the pupil grid, 0 outside."""
@@ -109,7 +118,7 @@ class AdaptiveSecondary:
 
     def forces_n(self, positions_nm: np.ndarray) -> np.ndarray:
         """Feed-forward actuator forces in N, force = K x."""
-        return self.stiffness_n_per_m @ (np.asarray(positions_nm, dtype=np.float64) * 1e-9)
+        return (self._stiffness32 @ np.asarray(positions_nm, dtype=np.float32)).astype(np.float64) * 1e-9
 
 
 @dataclass(frozen=True)

@@ -175,8 +175,10 @@ class ModalController:
             raise NonFiniteError("modes_to_commands: holds NaN or infinity")
         if not (math.isfinite(delay_frames) and delay_frames >= 0):
             raise ParameterError(f"delay_frames must be finite and >= 0, got {delay_frames}")
-        self._b = np.ascontiguousarray(b)
-        self._m2c = np.ascontiguousarray(m)
+        # float32 matrices: the MVMs are memory-bound, float32 halves their cost (as in real RTCs);
+        # the integrator state m stays float64.
+        self._b = np.ascontiguousarray(b, dtype=np.float32)
+        self._m2c = np.ascontiguousarray(m, dtype=np.float32)
         self.delay_frames = float(delay_frames)
         self.allow_unstable = bool(allow_unstable)
         self._n_controlled = self.n_modes if n_controlled is None else self._check_n_controlled(n_controlled)
@@ -312,10 +314,10 @@ class ModalController:
             ShapeError: ``slopes`` is not a vector of ``n_slopes`` values.
             NonFiniteError: ``slopes`` holds NaN or infinity (the state is left unchanged).
         """
-        s = np.asarray(slopes, dtype=np.float64)
+        s = np.asarray(slopes, dtype=np.float32)
         if s.shape != (self.n_slopes,):
             raise ShapeError(f"slopes: expected shape ({self.n_slopes},), got {s.shape}")
-        np.dot(self._b, s, out=self._scratch)
+        self._scratch[:] = self._b @ s
         if not np.all(np.isfinite(self._scratch)):
             raise NonFiniteError("slopes: NaN or infinity in the input (or in B s); frame refused")
         self._measurement, self._scratch = self._scratch, self._measurement
@@ -324,7 +326,7 @@ class ModalController:
             self._command += self._effective_gain * self._measurement
             # Uncontrolled modes stay at 0 (their g is 0; f m decays, but keep them exactly 0).
             self._command[self._n_controlled :] = 0.0
-        return self._m2c @ self._command
+        return (self._m2c @ self._command.astype(np.float32)).astype(np.float64)
 
     def reset(self) -> None:
         """Zero the modal command ``m`` (and the last measurement)."""

@@ -29,6 +29,7 @@ class LinearWFS:
         if interaction.ndim != 2 or not np.all(np.isfinite(interaction)):
             raise ShapeError(f"interaction matrix: expected a finite 2-D array, got shape {interaction.shape}")
         self.interaction = np.ascontiguousarray(interaction, dtype=np.float64)
+        self._interaction32 = np.ascontiguousarray(interaction, dtype=np.float32)   # the hot-path copy
         std = np.broadcast_to(np.asarray(slope_noise_std, dtype=np.float64), (self.n_slopes,))
         self.slope_noise_std = check_vector("slope_noise_std", std.copy(), self.n_slopes)
 
@@ -48,7 +49,7 @@ class LinearWFS:
     def measure_modes(self, residual_modes_nm: np.ndarray, rng: np.random.Generator | None = None) -> np.ndarray:
         """Slopes for residual modal coefficients; noiseless when ``rng`` is None."""
         a = check_vector("residual modal coefficients", residual_modes_nm, self.n_modes)
-        slopes = self.interaction @ a
+        slopes = (self._interaction32 @ a.astype(np.float32)).astype(np.float64)
         if rng is not None:
             slopes += self.slope_noise_std * rng.standard_normal(self.n_slopes)
         return slopes

@@ -16,9 +16,11 @@ modal coefficients (OPD nm): ``positions = M @ a``.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
+import scipy.sparse
 
 from soul_ao.errors import ConfigError
 from soul_ao.physics.asm import AdaptiveSecondary
@@ -48,14 +50,31 @@ class ModalBasis:
     modes_opd: np.ndarray
     modes_to_commands: np.ndarray
     variance_nm2: np.ndarray
+    opd_per_position: np.ndarray | None = None   # (n_valid_pixels, n_actuators): 2 x influence functions
+
+    # When the modes are mirror shapes, modes_opd = opd_per_position @ modes_to_commands, so the
+    # projection can go through the (sparse) influence functions: 5x fewer operations.
 
     @property
     def n_modes(self) -> int:
         return self.modes_opd.shape[1]
 
+    @functools.cached_property
+    def _projection(self) -> tuple:
+        """float32 operators of :meth:`project` (float32 halves the cost of these memory-bound MVMs)."""
+        n_pix = self.modes_opd.shape[0]
+        if self.opd_per_position is None:
+            return (np.ascontiguousarray(self.modes_opd.T / n_pix, dtype=np.float32),)
+        influence_t = scipy.sparse.csr_matrix(self.opd_per_position.T.astype(np.float32))
+        return (np.ascontiguousarray(self.modes_to_commands.T / n_pix, dtype=np.float32), influence_t)
+
     def project(self, opd_vector_nm: np.ndarray) -> np.ndarray:
-        """Modal coefficients (nm rms) of an OPD given on the valid pupil pixels."""
-        return self.modes_opd.T @ opd_vector_nm / self.modes_opd.shape[0]
+        """Modal coefficients (nm rms, float64) of an OPD given on the valid pupil pixels."""
+        opd = np.asarray(opd_vector_nm, dtype=np.float32)
+        operators = self._projection
+        if len(operators) == 2:
+            opd = operators[1] @ opd
+        return (operators[0] @ opd).astype(np.float64)
 
     def opd(self, coefficients_nm: np.ndarray) -> np.ndarray:
         """OPD on the valid pupil pixels of the given modal coefficients."""

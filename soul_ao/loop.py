@@ -16,33 +16,27 @@ import numpy as np
 
 from soul_ao.physics.controller import ModalController
 from soul_ao.physics.science import ScienceCamera, marechal_strehl
-from soul_ao.system import SoulSystem, make_atmosphere, make_controller, make_science
+from soul_ao.stages import (AsmStage, ControllerFrame, ControllerStage, MirrorFrame, TurbulenceFrame,
+                            TurbulenceStage, WfsFrame, WfsStage)
+from soul_ao.system import SoulSystem, make_science
 
 #: Mode ranges (1-based, inclusive) of the residual summary.
 MODE_RANGES = ((1, 2), (3, 10), (11, 100), (101, 300), (301, 500), (501, 600))
 
 
-def noise_rng(seed: int) -> np.random.Generator:
-    """The detector-noise generator of a run; the WFS node uses the same one."""
-    return np.random.default_rng([seed, 0x5750])
-
-
 @dataclass
 class FrameResult:
-    """Everything one lock-step frame produced (the data the ROS topics carry)."""
+    """Everything one lock-step frame produced: the data the ROS topics carry."""
 
-    frame: int
-    turbulence_opd_nm: np.ndarray
-    positions_nm: np.ndarray            # mirror shape the WFS saw in this frame (c(k - d))
-    slopes: np.ndarray
-    modal_measurement_nm: np.ndarray    # B s
-    modal_command_nm: np.ndarray        # m(k)
-    commands_nm: np.ndarray             # c(k) = M m(k), before the ASM's limits
-    applied_positions_nm: np.ndarray    # c(k) after the limits, held from frame k + d
-    forces_n: np.ndarray                # forces of the positions the WFS saw
-    residual_modes_nm: np.ndarray       # true residual, modal coefficients
-    turbulence_modes_nm: np.ndarray
-    n_clipped: int
+    turbulence: TurbulenceFrame
+    mirror: MirrorFrame              # the shape the WFS saw in this frame (command of frame k - d)
+    wfs: WfsFrame
+    controller: ControllerFrame
+    applied: MirrorFrame             # this frame's command after the ASM's limits, held from k + d
+
+    @property
+    def frame(self) -> int:
+        return self.turbulence.frame
 
 
 @dataclass
@@ -63,16 +57,19 @@ class LoopStatistics:
         self.residual_sq_nm2 = np.zeros(self.n_modes)
         self.turbulence_sq_nm2 = np.zeros(self.n_modes)
 
-    def add(self, result: FrameResult, fitting_var_nm2: float) -> None:
+    def add(self, result: FrameResult) -> None:
         if result.frame < self.start_frame:
             return
         self.frames += 1
-        self.residual_sq_nm2 += result.residual_modes_nm**2
-        self.turbulence_sq_nm2 += result.turbulence_modes_nm**2
-        self.fitting_sq_nm2 += fitting_var_nm2
-        self.force_sq_n2 += float(result.forces_n @ result.forces_n)
-        self.force_samples += result.forces_n.size
-        self.clipped_frames += result.n_clipped > 0
+        residual = result.wfs.residual_modes_nm.astype(np.float64)
+        self.residual_sq_nm2 += residual**2
+        self.turbulence_sq_nm2 += result.turbulence.modes_nm.astype(np.float64) ** 2
+        self.fitting_sq_nm2 += max(result.wfs.residual_rms_nm**2 - float(residual @ residual), 0.0)
+        forces = result.mirror.forces_n.astype(np.float64)
+        self.force_sq_n2 += float(forces @ forces)
+        self.force_samples += forces.size
+        report = result.applied.report
+        self.clipped_frames += bool(report is not None and report.violated)
 
     @property
     def residual_rms_nm(self) -> float:
@@ -91,59 +88,41 @@ class LoopStatistics:
 
 
 class LockstepLoop:
-    """The whole loop, one frame per :meth:`step`."""
+    """The whole loop, one frame per :meth:`step`: the four stages with their float32 hand-overs."""
 
     def __init__(self, system: SoulSystem, controller: ModalController | None = None, *,
                  discard_frames: int = 0) -> None:
         self.system = system
-        config = system.config
-        self.config = config
-        self.atmosphere = make_atmosphere(config, system.pupil)
-        self.controller = controller or make_controller(config, system.basis, system.wfs.interaction)
-        self.science: ScienceCamera = make_science(config, system.pupil)
-        self.rng = noise_rng(config.seed)
-        self.delay = config.loop.delay_frames
+        self.config = system.config
+        self.turbulence = TurbulenceStage(system)
+        self.wfs = WfsStage(system)
+        self.rtc = ControllerStage(system, controller)
+        self.asm = AsmStage(system)
+        self.science: ScienceCamera = make_science(self.config, system.pupil)
         self.frame = 0
-        n_act = system.asm.n_actuators
-        self._pending: dict[int, tuple[np.ndarray, np.ndarray]] = {}
-        self._current = (np.zeros(n_act), np.zeros(n_act))       # positions (nm), their forces (N)
+        self._held = {m.frame: m for m in self.asm.initial()}
         self.stats = LoopStatistics(system.basis.n_modes, start_frame=discard_frames)
-        self.last_strehl: float | None = None
 
-    def mirror_at(self, frame: int) -> tuple[np.ndarray, np.ndarray]:
-        """Mirror positions and forces held at ``frame``: the last command due at or before it (0 at start)."""
-        if frame in self._pending:
-            self._current = self._pending.pop(frame)
-        return self._current
+    @property
+    def controller(self) -> ModalController:
+        return self.rtc.controller
 
     def step(self) -> FrameResult:
         k = self.frame
-        system = self.system
-        turbulence = self.atmosphere.step()
-        positions, forces = self.mirror_at(k)
-        turbulence_vector = turbulence[system.pupil.mask]
-        turbulence_modes = system.basis.project(turbulence_vector)
-        residual_modes = system.wfs.residual_modes(turbulence_modes, positions)
-        slopes = system.wfs.measure(turbulence, positions, self.rng, residual_modes_nm=residual_modes)
-        commands = self.controller.step(slopes)
-        report = system.mirror.apply(k, commands)
-        if system.mirror.opened_at_frame is not None and self.controller.loop_closed:
+        turbulence = self.turbulence.step()
+        mirror = self._held.pop(k)
+        wfs = self.wfs.measure(turbulence, mirror.positions_nm)
+        rtc = self.rtc.step(k, wfs.slopes)
+        applied = self.asm.command(k, rtc.commands_nm)
+        if self.asm.loop_opened_at_frame is not None and self.controller.loop_closed:
             self.controller.open_loop()
-            self.controller.reset()
-        self._pending[k + self.delay] = (report.positions_nm, report.forces_n)
-        result = FrameResult(
-            frame=k, turbulence_opd_nm=turbulence, positions_nm=positions, slopes=slopes,
-            modal_measurement_nm=self.controller.modal_measurement.copy(),
-            modal_command_nm=self.controller.modal_command.copy(), commands_nm=commands,
-            applied_positions_nm=report.positions_nm, forces_n=forces,
-            residual_modes_nm=residual_modes, turbulence_modes_nm=turbulence_modes,
-            n_clipped=report.n_stroke_clipped + report.n_force_clipped)
-        piston_free = turbulence_vector - turbulence_vector.mean()
-        fitting = max(float(piston_free @ piston_free) / piston_free.size - float(turbulence_modes @ turbulence_modes), 0.0)
-        self.stats.add(result, fitting)
+        self._held[applied.frame] = applied
+        self._held.setdefault(k + 1, mirror)          # the shape stays until a new one is due
+        result = FrameResult(turbulence, mirror, wfs, rtc, applied)
+        self.stats.add(result)
         if k >= self.stats.start_frame and (k - self.stats.start_frame) % self.config.science.psf_every_frames == 0:
-            residual_map = turbulence - system.asm.opd_map_nm(positions)
-            self.last_strehl = self.science.add(residual_map)
+            residual = turbulence.opd_nm.astype(np.float64) - self.asm.opd_map_nm(mirror.positions_nm)
+            self.science.add(residual)
         self.frame += 1
         return result
 
@@ -186,7 +165,7 @@ class RunSummary:
                    long_exposure_strehl=loop.science.long_exposure_strehl if loop.science.n_frames else float("nan"),
                    marechal_strehl=marechal_strehl(stats.residual_rms_nm, wavelength),
                    residual_rms_nm=stats.residual_rms_nm, mode_range_rms_nm=ranges, force_rms_n=stats.force_rms_n,
-                   clipped_frames=stats.clipped_frames, loop_opened_at_frame=loop.system.mirror.opened_at_frame,
+                   clipped_frames=stats.clipped_frames, loop_opened_at_frame=loop.asm.loop_opened_at_frame,
                    frames_per_s=frames_per_s)
 
     def format(self) -> str:

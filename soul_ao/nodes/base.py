@@ -1,0 +1,352 @@
+"""Plumbing shared by the four loop nodes: configuration, QoS, frame-tagged topics, live parameters.
+
+Every node is a thin adapter over one stage of :mod:`soul_ao.stages`. This module gives them:
+
+- the common parameters: ``config_file`` (YAML over the built-in default, ``''`` = default),
+  ``overrides`` (``key=value`` strings), ``pacing`` (``lockstep`` | ``realtime``) and ``max_frames``
+  (0 = run forever), all read-only once the node runs;
+- :data:`LOOP_QOS`: reliable, keep-last 16, transient-local. Transient-local makes a publisher hand
+  its last 16 messages to a subscriber that matches late: frame 0 is never lost at start-up, and a
+  restarted node receives the recent frames it needs to rejoin (see :mod:`soul_ao.nodes.graph`);
+- :meth:`LoopNode.subscribe_array`: parses a soul_ao Float32MultiArray, refuses a wrong shape or a
+  NaN with one log line naming topic and frame (the receiver keeps its previous state), and hands
+  over frame, array copy and the publish/receive timestamps;
+- live parameters validated as a whole in ``add_on_set_parameters_callback`` (the client sees the
+  reason of a refusal) and applied at the next frame boundary (:meth:`LoopNode.apply_pending`), the
+  frame at which they took effect being logged and published on ``loop_events``;
+- ``loop_events`` and ``loop_diagnostics``: ``std_msgs/String`` holding one JSON object each
+  (see :func:`event_message`); diagnostics once a second: frames, rate, missed/late frames, refused
+  messages, processing time per frame (median, p99 in ms);
+- :func:`run_node`: the ``main()`` of every node (EventsExecutor, clean shutdown on SIGINT/SIGTERM).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import sys
+import time
+from collections import deque
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import numpy as np
+
+from soul_ao.config import SoulConfig, load_config
+from soul_ao.errors import NonFiniteError, ShapeError, SoulAOError
+from soul_ao.nodes.messages import make_array_message, parse_array_message
+
+import rclpy
+from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
+from rclpy.duration import Duration
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.task import Future
+from std_msgs.msg import Float32MultiArray, String
+
+PACING_MODES = ("lockstep", "realtime")
+#: QoS of every loop topic (see the module docstring for why transient-local).
+LOOP_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=16, reliability=ReliabilityPolicy.RELIABLE,
+                      durability=DurabilityPolicy.TRANSIENT_LOCAL)
+#: QoS of loop_events (keep more: events are rare and a late monitor wants them all).
+EVENTS_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100, reliability=ReliabilityPolicy.RELIABLE,
+                        durability=DurabilityPolicy.TRANSIENT_LOCAL)
+EVENTS_TOPIC = "loop_events"
+DIAGNOSTICS_TOPIC = "loop_diagnostics"
+DIAGNOSTICS_PERIOD_S = 1.0
+
+
+def event_message(payload: dict[str, Any]) -> String:
+    """A ``std_msgs/String`` whose ``data`` is ``payload`` as compact JSON."""
+    return String(data=json.dumps(payload, separators=(",", ":"), allow_nan=False, default=_jsonable))
+
+
+def _jsonable(value: Any) -> Any:
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, (np.floating, np.integer, np.bool_)):
+        return value.item()
+    if isinstance(value, (tuple, list)) or hasattr(value, "__iter__"):
+        return list(value)
+    raise TypeError(f"not JSON-serialisable: {value!r}")
+
+
+class LatencyWindow:
+    """Latencies of the last ``size`` messages of one hop (ms), for median/p99 reports."""
+
+    def __init__(self, size: int = 2000) -> None:
+        self.values: deque[float] = deque(maxlen=size)
+
+    def add(self, latency_ms: float) -> None:
+        self.values.append(latency_ms)
+
+    def summary(self) -> list[float] | None:
+        if not self.values:
+            return None
+        a = np.fromiter(self.values, dtype=np.float64)
+        return [round(float(np.median(a)), 4), round(float(np.percentile(a, 99)), 4)]
+
+
+class LoopNode(Node):
+    """A loop stage as a ROS 2 node (subclasses: one per stage).
+
+    Subclasses set :attr:`LIVE_PARAMETERS` (names), declare them with :meth:`declare_live`, implement
+    :meth:`validate_changes` (raise SoulAOError/ValueError to refuse) and :meth:`apply_changes`.
+    """
+
+    NODE_NAME = "soul_node"
+    LIVE_PARAMETERS: tuple[str, ...] = ()
+
+    def __init__(self, *, system: Any | None = None, node_name: str | None = None) -> None:
+        super().__init__(node_name or self.NODE_NAME)
+        ro = ParameterDescriptor(read_only=True)
+        self.declare_parameter("config_file", "", ro)
+        self.declare_parameter("overrides", Parameter.Type.STRING_ARRAY, ro)
+        self.declare_parameter("pacing", "lockstep", ro)
+        self.declare_parameter("max_frames", 0, ro)
+        config_file = str(self.get_parameter("config_file").value or "")
+        overrides = [o for o in (self.get_parameter("overrides").value or []) if o]
+        self.pacing = str(self.get_parameter("pacing").value)
+        if self.pacing not in PACING_MODES:
+            raise SoulAOError(f"parameter pacing: must be one of {', '.join(PACING_MODES)}, got {self.pacing!r}")
+        self.max_frames = int(self.get_parameter("max_frames").value)
+        if self.max_frames < 0:
+            raise SoulAOError(f"parameter max_frames: must be >= 0 (0 = forever), got {self.max_frames}")
+        self.config: SoulConfig = load_config(config_file or None, overrides)
+        if system is None:
+            from soul_ao.system import SoulSystem
+            system = SoulSystem.build(self.config)
+        self.system = system
+        self.delay = self.config.loop.delay_frames
+        self.events_pub = self.create_publisher(String, EVENTS_TOPIC, EVENTS_QOS)
+        self.diag_pub = self.create_publisher(String, DIAGNOSTICS_TOPIC, 10)
+        self._publishers_by_topic: dict[str, Any] = {}
+        self._pending: dict[str, Any] = {}
+        self._internal_set = False
+        self.finished = Future()
+        # Counters for the diagnostics.
+        self.frames_done = 0
+        self.last_frame: int | None = None
+        self.missed = 0
+        self.late = 0
+        self.refused = 0
+        self.process_ms = LatencyWindow()
+        self._diag_t0 = time.monotonic()
+        self._diag_frames0 = 0
+        self.create_timer(DIAGNOSTICS_PERIOD_S, self.publish_diagnostics)
+
+    # --- parameters ------------------------------------------------------------------------------
+    def declare_live(self, name: str, value: Any, description: str) -> None:
+        self.declare_parameter(name, value, ParameterDescriptor(description=description))
+
+    def start_parameter_callbacks(self) -> None:
+        """Register validation and application callbacks (after every parameter is declared)."""
+        current = self.live_values()
+        try:
+            self.validate_changes(current, current)
+        except (SoulAOError, ValueError, TypeError) as err:
+            raise SoulAOError(f"{self.get_name()}: initial parameters refused: {err}") from err
+        self.apply_initial(current)
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+        self.add_post_set_parameters_callback(self._post_set_parameters)
+
+    def live_values(self) -> dict[str, Any]:
+        """Declared values of the live parameters (applied state plus accepted, pending changes)."""
+        return {name: self.get_parameter(name).value for name in self.LIVE_PARAMETERS}
+
+    def _on_set_parameters(self, parameters: list[Parameter]) -> SetParametersResult:
+        changes = {p.name: p.value for p in parameters if p.name in self.LIVE_PARAMETERS}
+        if not changes or self._internal_set:
+            return SetParametersResult(successful=True)
+        merged = {**self.live_values(), **changes}
+        try:
+            self.validate_changes(changes, merged)
+        except (SoulAOError, ValueError, TypeError) as err:
+            self.get_logger().warning(f"parameter change {sorted(changes)} refused: {err}")
+            return SetParametersResult(successful=False, reason=str(err))
+        return SetParametersResult(successful=True)
+
+    def _post_set_parameters(self, parameters: list[Parameter]) -> None:
+        if self._internal_set:
+            return
+        for p in parameters:
+            if p.name in self.LIVE_PARAMETERS:
+                self._pending[p.name] = p.value
+
+    def set_internal(self, values: dict[str, Any]) -> None:
+        """Update declared parameters from inside the node (no validation, nothing queued)."""
+        self._internal_set = True
+        try:
+            self.set_parameters([Parameter(k, value=v) for k, v in values.items()])
+        finally:
+            self._internal_set = False
+
+    def apply_pending(self, frame: int) -> None:
+        """Apply the accepted parameter changes at the boundary of ``frame`` and publish the event."""
+        if not self._pending:
+            return
+        changes, self._pending = self._pending, {}
+        try:
+            self.apply_changes(changes, frame)
+        except (SoulAOError, ValueError) as err:  # validated before: should not happen
+            self.get_logger().error(f"frame {frame}: parameter change {sorted(changes)} failed: {err}")
+            self.publish_event("parameter_error", frame, changes=changes, reason=str(err))
+            return
+        summary = {k: (v if not isinstance(v, (list, tuple, np.ndarray)) or len(v) <= 8 else f"[{len(v)} values]")
+                   for k, v in changes.items()}
+        self.get_logger().info(f"frame {frame}: parameters took effect: {summary}")
+        self.publish_event("parameters", frame, changes=changes)
+
+    def apply_initial(self, values: dict[str, Any]) -> None:
+        """Apply the start-up values (a parameter file may have changed them from the configuration)."""
+        self.apply_changes(values, 0)
+
+    def validate_changes(self, changes: dict[str, Any], merged: dict[str, Any]) -> None:
+        """Refuse (raise) a change set; ``merged`` is the whole live state after the change."""
+
+    def apply_changes(self, changes: dict[str, Any], frame: int) -> None:
+        """Apply validated changes at the boundary of ``frame``."""
+
+    # --- topics ----------------------------------------------------------------------------------
+    def array_publisher(self, topic: str) -> Any:
+        pub = self.create_publisher(Float32MultiArray, topic, LOOP_QOS)
+        self._publishers_by_topic[topic] = pub
+        return pub
+
+    def publish_array(self, topic: str, frame: int, array: np.ndarray, labels: Sequence[str]) -> None:
+        self._publishers_by_topic[topic].publish(make_array_message(frame, array, labels))
+
+    def subscribe_array(self, topic: str, shape: tuple[int, ...] | None,
+                        handler: Callable[[int, np.ndarray, int], None]) -> Any:
+        """Subscribe to a frame-tagged array topic; ``handler(frame, array copy, received_ns)``.
+
+        A message of the wrong shape, with a bad frame label or with NaN/inf is refused with one log
+        line naming topic and frame; the handler is not called (the node keeps its state).
+        (The EventsExecutor of Kilted cannot deliver rmw message info, so the per-hop latency from
+        publish timestamps is measured by :class:`soul_ao.nodes.graph.LoopMonitor` instead.)
+        """
+        resolved = self.resolve_topic_name(topic)
+
+        def callback(msg: Float32MultiArray) -> None:
+            try:
+                frame, values = parse_array_message(msg, expected_shape=shape, topic=resolved)
+            except (ShapeError, NonFiniteError) as err:
+                self.refused += 1
+                self.get_logger().error(f"message refused, state kept: {err}")
+                return
+            handler(frame, np.array(values, dtype=np.float32), time.time_ns())
+
+        return self.create_subscription(Float32MultiArray, topic, callback, LOOP_QOS)
+
+    def publish_event(self, event: str, frame: int | None, **fields: Any) -> None:
+        """One JSON event on ``loop_events``: ``{"node", "event", "frame", "stamp_ns", ...}``."""
+        payload = {"node": self.get_fully_qualified_name(), "event": event, "frame": frame,
+                   "stamp_ns": time.time_ns(), **fields}
+        self.events_pub.publish(event_message(payload))
+
+    def frame_done(self, frame: int, started_s: float) -> None:
+        self.frames_done += 1
+        self.last_frame = frame
+        self.process_ms.add((time.perf_counter() - started_s) * 1e3)
+
+    def extra_diagnostics(self) -> dict[str, Any]:
+        return {}
+
+    def publish_diagnostics(self) -> None:
+        now = time.monotonic()
+        rate = (self.frames_done - self._diag_frames0) / max(now - self._diag_t0, 1e-9)
+        self._diag_t0, self._diag_frames0 = now, self.frames_done
+        payload = {"node": self.get_fully_qualified_name(), "pacing": self.pacing, "frame": self.last_frame,
+                   "frames": self.frames_done, "rate_hz": round(rate, 2), "missed": self.missed,
+                   "late": self.late, "refused": self.refused,
+                   "process_ms": self.process_ms.summary(), **self.extra_diagnostics()}
+        self.diag_pub.publish(event_message(payload))
+
+    def finish(self) -> None:
+        """Stop spinning (max_frames reached)."""
+        if not self.finished.done():
+            self.publish_diagnostics()
+            self.get_logger().info(f"max_frames={self.max_frames} reached after frame {self.last_frame}: stopping")
+            self.finished.set_result(True)
+
+    def wait_all_acked(self, timeout_s: float = 2.0) -> None:
+        """Give subscribers the time to acknowledge what was published (before the process exits)."""
+        deadline = time.monotonic() + timeout_s
+        for pub in [*self._publishers_by_topic.values(), self.events_pub]:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0 or pub.get_subscription_count() == 0:
+                continue
+            pub.wait_for_all_acked(Duration(seconds=remaining))
+
+
+class FrameBuffer:
+    """Arrays of several inputs, keyed by frame, until a frame has them all."""
+
+    def __init__(self, inputs: Sequence[str], keep: int = 64) -> None:
+        self.inputs = tuple(inputs)
+        self.data: dict[str, dict[int, np.ndarray]] = {name: {} for name in self.inputs}
+        self.keep = keep
+
+    def put(self, name: str, frame: int, array: np.ndarray) -> None:
+        store = self.data[name]
+        store[frame] = array
+        if len(store) > self.keep:
+            for old in sorted(store)[: len(store) - self.keep]:
+                del store[old]
+
+    def complete(self, frame: int, names: Sequence[str] | None = None) -> bool:
+        return all(frame in self.data[n] for n in (names or self.inputs))
+
+    def first_complete(self, names: Sequence[str] | None = None) -> int | None:
+        names = tuple(names or self.inputs)
+        frames = set(self.data[names[0]])
+        for n in names[1:]:
+            frames &= set(self.data[n])
+        return min(frames) if frames else None
+
+    def pop(self, name: str, frame: int) -> np.ndarray:
+        return self.data[name].pop(frame)
+
+    def drop_before(self, frame: int, names: Sequence[str] | None = None) -> None:
+        for n in names or self.inputs:
+            store = self.data[n]
+            for old in [f for f in store if f < frame]:
+                del store[old]
+
+
+def run_node(node_class: type[LoopNode], args: Sequence[str] | None = None) -> int:
+    """``main()`` of a loop node: init, build, spin (EventsExecutor) until max_frames or a signal."""
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+    from rclpy.executors import ExternalShutdownException
+    from rclpy.experimental import EventsExecutor
+
+    rclpy.init(args=list(sys.argv if args is None else args))
+    node: LoopNode | None = None
+    executor = None
+    code = 0
+    try:
+        node = node_class()
+        executor = EventsExecutor()
+        executor.add_node(node)
+        executor.spin_until_future_complete(node.finished)
+        if node.finished.done():
+            node.wait_all_acked()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except SoulAOError as err:
+        print(f"{node_class.NODE_NAME}: error: {err}", file=sys.stderr)
+        code = 2
+    finally:
+        if executor is not None:
+            executor.shutdown()
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return code
+
+
+def install_sigterm_as_interrupt() -> None:
+    """Make SIGTERM raise KeyboardInterrupt (for processes that are not rclpy-signal-handled)."""
+    signal.signal(signal.SIGTERM, lambda *_: (_ for _ in ()).throw(KeyboardInterrupt()))

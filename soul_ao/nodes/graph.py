@@ -1,0 +1,245 @@
+"""Start and stop the loop's node processes as one supervised group.
+
+:class:`LoopGraph` runs each node (``turbulence_source``, ``wfs_camera``, ``controller``, ``asm``, and
+``recorder`` when asked) as its own process, ``python -m soul_ao.nodes.<name> --ros-args ...``, with
+one parameter file for the common parameters (``config_file``, ``overrides``, ``pacing``,
+``max_frames``) and per-node parameters, under a namespace (default ``/soul``), in its own ROS domain
+if given, with ``OPENBLAS_NUM_THREADS=1`` (bit-identical BLAS results, and 4 processes on 2 cores).
+Each process gets its own process group and is stopped by it (SIGINT, then SIGTERM, then SIGKILL):
+nothing is left running. Output goes to one log file per node.
+
+Faults: in ``lockstep`` a dead node stalls the loop (every stage waits for its inputs) and
+:meth:`LoopGraph.poll` names it; :meth:`LoopGraph.restart` starts it again and it rejoins without
+restarting the others, thanks to the topics' transient-local history of 16 frames: a restarted
+node receives the recent frames, starts at the oldest complete one, and the others ignore what they
+have already processed. The restarted node's own state is new (a controller restarts with m = 0, a
+WFS with a fresh noise sequence, live parameter changes are lost), so the data after a restart
+differs from an uninterrupted run; the turbulence source continues its atmosphere exactly (same seed,
+stepped forward). A node dead for more than 16 frames of another node's output cannot rejoin.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Sequence
+
+import yaml
+
+from soul_ao.errors import SoulAOError
+from soul_ao.nodes.ros_env import ros_environment
+
+#: The loop's nodes in the order the light travels; the recorder is added by name.
+LOOP_NODES = ("turbulence_source", "wfs_camera", "controller", "asm")
+#: node name -> module run with ``python -m``.
+NODE_MODULES = {name: f"soul_ao.nodes.{name}" for name in (*LOOP_NODES, "recorder", "player")}
+#: Environment every node process gets on top of ros_environment().
+SINGLE_THREAD_ENV = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+
+
+class GraphError(SoulAOError):
+    """A node of the graph could not start, or died."""
+
+
+@dataclass
+class NodeProcess:
+    """One node of the graph: its name, extra parameters and, once started, its process."""
+
+    name: str
+    module: str
+    parameters: dict[str, Any] = field(default_factory=dict)
+    process: subprocess.Popen | None = None
+    log_path: Path | None = None
+    restarts: int = 0
+
+    @property
+    def pid(self) -> int | None:
+        return None if self.process is None else self.process.pid
+
+    def returncode(self) -> int | None:
+        return None if self.process is None else self.process.poll()
+
+
+class LoopGraph:
+    """The loop's node processes as a context manager: ``with LoopGraph(...) as graph: ...``.
+
+    Args:
+        config_path: YAML file over the built-in default configuration (None = default).
+        overrides: ``key=value`` configuration overrides (the nodes' ``overrides`` parameter).
+        namespace: ROS namespace of every node and topic.
+        pacing: ``lockstep`` or ``realtime``.
+        domain_id: ROS_DOMAIN_ID of the processes (None = inherit).
+        with_recorder: also start the ``recorder`` node.
+        extra_ros_args: more ``--ros-args`` arguments given to every node.
+        max_frames: the nodes stop after this many frames (0 = run until stopped).
+        node_parameters: per-node parameters, ``{"controller": {"gain_scale": 0.5}}``.
+        log_dir: where the node logs go (default: a temporary folder removed at stop).
+        env: more environment variables for the processes.
+    """
+
+    def __init__(self, config_path: str | os.PathLike[str] | None = None, overrides: Sequence[str] = (), *,
+                 namespace: str = "/soul", pacing: str = "lockstep", domain_id: int | None = None,
+                 with_recorder: bool = False, extra_ros_args: Sequence[str] = (), max_frames: int = 0,
+                 node_parameters: dict[str, dict[str, Any]] | None = None,
+                 log_dir: str | os.PathLike[str] | None = None, env: dict[str, str] | None = None) -> None:
+        if pacing not in ("lockstep", "realtime"):
+            raise GraphError(f"pacing must be lockstep or realtime, got {pacing!r}")
+        self.config_path = "" if config_path is None else str(Path(config_path).resolve())
+        self.overrides = [str(o) for o in overrides]
+        self.namespace = namespace if namespace.startswith("/") else "/" + namespace
+        self.pacing = pacing
+        self.domain_id = domain_id
+        self.extra_ros_args = list(extra_ros_args)
+        self.max_frames = int(max_frames)
+        self.env = {**ros_environment(domain_id), **SINGLE_THREAD_ENV, **(env or {})}
+        self._tmp: tempfile.TemporaryDirectory[str] | None = None
+        self.log_dir = Path(log_dir) if log_dir is not None else None
+        parameters = node_parameters or {}
+        names = [*LOOP_NODES, *(["recorder"] if with_recorder else [])]
+        self.nodes: list[NodeProcess] = [NodeProcess(n, NODE_MODULES[n], dict(parameters.get(n, {}))) for n in names]
+        self._params_file: Path | None = None
+
+    # --- nodes -----------------------------------------------------------------------------------
+    def node(self, name: str) -> NodeProcess:
+        for node in self.nodes:
+            if node.name == name:
+                return node
+        raise GraphError(f"no node {name!r} in the graph (nodes: {', '.join(n.name for n in self.nodes)})")
+
+    def add_node(self, name: str, module: str | None = None, parameters: dict[str, Any] | None = None) -> NodeProcess:
+        """Add a node by name (e.g. ``recorder``) before :meth:`start`."""
+        node = NodeProcess(name, module or NODE_MODULES[name], dict(parameters or {}))
+        self.nodes.append(node)
+        return node
+
+    def command(self, node: NodeProcess) -> list[str]:
+        """The command line that starts ``node``."""
+        assert self._params_file is not None
+        return [sys.executable, "-m", node.module, "--ros-args", "-r", f"__ns:={self.namespace}",
+                "--params-file", str(self._params_file), *self.extra_ros_args]
+
+    def _write_parameters(self) -> None:
+        common: dict[str, Any] = {"config_file": self.config_path, "pacing": self.pacing,
+                                  "max_frames": self.max_frames}
+        if self.overrides:                     # an empty YAML list has no type for rcl: leave it out
+            common["overrides"] = self.overrides
+        data: dict[str, Any] = {"/**": {"ros__parameters": common}}
+        for node in self.nodes:
+            if node.parameters:
+                data[f"{self.namespace}/{node.name}"] = {"ros__parameters": node.parameters}
+        assert self.log_dir is not None
+        self._params_file = self.log_dir / "graph_parameters.yaml"
+        self._params_file.write_text(yaml.safe_dump(data, sort_keys=False))
+
+    def _spawn(self, node: NodeProcess) -> None:
+        assert self.log_dir is not None
+        node.log_path = self.log_dir / f"{node.name}.log"
+        log = open(node.log_path, "ab")
+        try:
+            node.process = subprocess.Popen(self.command(node), env=self.env, stdout=log, stderr=subprocess.STDOUT,
+                                            stdin=subprocess.DEVNULL, start_new_session=True)
+        finally:
+            log.close()
+
+    def start(self) -> "LoopGraph":
+        """Start every node (each in its own process group)."""
+        if self.log_dir is None:
+            self._tmp = tempfile.TemporaryDirectory(prefix="soul_ao_graph_")
+            self.log_dir = Path(self._tmp.name)
+        self.log_dir.mkdir(parents=True, exist_ok=True)
+        self._write_parameters()
+        try:
+            for node in self.nodes:
+                self._spawn(node)
+        except OSError as err:
+            self.stop()
+            raise GraphError(f"cannot start node {node.name}: {err}") from err
+        return self
+
+    def restart(self, name: str) -> NodeProcess:
+        """Start node ``name`` again (after it died or was killed); the others keep running."""
+        node = self.node(name)
+        if node.returncode() is None and node.process is not None:
+            raise GraphError(f"node {name} is still running (pid {node.pid})")
+        node.restarts += 1
+        self._spawn(node)
+        return node
+
+    def kill(self, name: str, sig: int = signal.SIGKILL) -> None:
+        """Send ``sig`` to node ``name``'s process group (for fault tests) and reap it."""
+        node = self.node(name)
+        if node.process is None:
+            return
+        _signal_group(node.process, sig)
+        try:
+            node.process.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            _signal_group(node.process, signal.SIGKILL)
+            node.process.wait(timeout=10)
+
+    def poll(self) -> list[tuple[str, int]]:
+        """The nodes that have exited, as (name, return code)."""
+        return [(n.name, rc) for n in self.nodes if (rc := n.returncode()) is not None]
+
+    def running(self) -> list[str]:
+        return [n.name for n in self.nodes if n.process is not None and n.returncode() is None]
+
+    def wait(self, timeout_s: float) -> bool:
+        """Wait until every node has exited (max_frames runs); True if they all did in time."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if not self.running():
+                return True
+            time.sleep(0.05)
+        return not self.running()
+
+    def log(self, name: str) -> str:
+        node = self.node(name)
+        if node.log_path is None or not node.log_path.exists():
+            return ""
+        return node.log_path.read_text(errors="replace")
+
+    def stop(self, timeout_s: float = 5.0) -> dict[str, int | None]:
+        """Stop every node: SIGINT, then SIGTERM, then SIGKILL; return the exit codes."""
+        for sig, wait_s in ((signal.SIGINT, timeout_s), (signal.SIGTERM, 2.0), (signal.SIGKILL, 5.0)):
+            alive = [n for n in self.nodes if n.process is not None and n.process.poll() is None]
+            if not alive:
+                break
+            for n in alive:
+                _signal_group(n.process, sig)
+            deadline = time.monotonic() + wait_s
+            for n in alive:
+                try:
+                    n.process.wait(timeout=max(deadline - time.monotonic(), 0.01))
+                except subprocess.TimeoutExpired:
+                    pass
+        for n in self.nodes:                     # anything left in a node's group (children)
+            if n.process is not None:
+                _signal_group(n.process, signal.SIGKILL)
+        codes = {n.name: n.returncode() for n in self.nodes}
+        return codes
+
+    def close(self) -> None:
+        self.stop()
+        if self._tmp is not None:
+            self._tmp.cleanup()
+            self._tmp = None
+
+    def __enter__(self) -> "LoopGraph":
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def _signal_group(process: subprocess.Popen, sig: int) -> None:
+    try:
+        os.killpg(process.pid, sig)
+    except (ProcessLookupError, PermissionError):
+        pass

@@ -1,0 +1,156 @@
+"""``turbulence_source``: the frozen-flow atmosphere, and the loop's frame clock.
+
+Publishes ``turbulence_opd`` (rows, columns; nm OPD, 0 outside the pupil) and ``turbulence_modes``
+(modes; nm) for frame ``k``, from :class:`soul_ao.stages.TurbulenceStage`.
+
+Pacing:
+
+- ``lockstep``: frame ``k`` is published once the ASM's ``actuator_positions`` of frame ``k`` has
+  been seen (the shape the WFS needs to measure it), so at most ``d`` frames are in flight and no
+  frame is ever dropped. Frame ``k + 1`` is computed right after ``k`` is published, while the rest
+  of the loop works.
+- ``realtime``: a timer at ``loop.frame_rate_hz`` publishes one frame per tick; a tick that comes
+  later than one frame period after its due time counts as a missed deadline.
+
+Start and rejoin: the first ``actuator_positions`` message seen (frame ``p``) sets the first frame
+published, ``max(0, p - d + 1)``; on a fresh loop that is 0 (the ASM's initial flat frames), after a
+restart of this node it is where the loop stands (the atmosphere is stepped forward to it with the
+same seed, so the turbulence continues as if the node had not died; live changes of seeing and wind
+are lost with the process). Frames the WFS has already measured are ignored by it.
+
+Live parameters: ``seeing_arcsec`` (double, ", at 500 nm), ``wind_speed_m_s`` and
+``wind_direction_deg`` (double arrays, one value per layer).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from typing import Any
+
+import numpy as np
+
+from soul_ao.errors import ParameterError
+from soul_ao.nodes.base import LoopNode, run_node
+from soul_ao.stages import TurbulenceFrame, TurbulenceStage
+
+
+class TurbulenceSourceNode(LoopNode):
+    NODE_NAME = "turbulence_source"
+    LIVE_PARAMETERS = ("seeing_arcsec", "wind_speed_m_s", "wind_direction_deg")
+
+    def __init__(self, **kw: Any) -> None:
+        super().__init__(**kw)
+        self.stage = TurbulenceStage(self.system)
+        atm = self.config.atmosphere
+        self.n_layers = len(atm.layers)
+        self.declare_live("seeing_arcsec", float(atm.seeing_arcsec), "seeing FWHM at 500 nm [arcsec]")
+        self.declare_live("wind_speed_m_s", [float(l.wind_speed_m_s) for l in atm.layers], "wind speed per layer [m/s]")
+        self.declare_live("wind_direction_deg", [float(l.wind_direction_deg) for l in atm.layers],
+                          "wind direction per layer [deg]")
+        self.start_parameter_callbacks()
+        n = self.system.pupil.n_pixels
+        self.opd_shape = (n, n)
+        self.array_publisher("turbulence_opd")
+        self.array_publisher("turbulence_modes")
+        self.positions_seen = -1
+        self.next_frame: int | None = None
+        self.ready: TurbulenceFrame | None = None
+        self.frame_time_s = self.config.loop.frame_time_s
+        self.subscribe_array("actuator_positions", (self.system.asm.n_actuators,), self.on_positions)
+        self.t0: float | None = None
+        if self.pacing == "realtime":
+            self.timer = self.create_timer(self.frame_time_s, self.on_tick)
+        self.get_logger().info(f"turbulence source ready ({self.pacing}, {self.config.loop.frame_rate_hz:g} Hz, "
+                               f"seeing {atm.seeing_arcsec}\")")
+
+    # --- parameters ------------------------------------------------------------------------------
+    def validate_changes(self, changes: dict[str, Any], merged: dict[str, Any]) -> None:
+        seeing = float(merged["seeing_arcsec"])
+        if not (math.isfinite(seeing) and seeing > 0):
+            raise ParameterError(f"seeing_arcsec must be finite and > 0 arcsec, got {seeing}")
+        for name in ("wind_speed_m_s", "wind_direction_deg"):
+            values = np.asarray(merged[name], dtype=np.float64)
+            if values.shape != (self.n_layers,):
+                raise ParameterError(f"{name}: expected {self.n_layers} values (one per layer), got {values.size}")
+            if not np.all(np.isfinite(values)):
+                raise ParameterError(f"{name}: holds NaN or infinity")
+        if np.any(np.asarray(merged["wind_speed_m_s"]) < 0):
+            raise ParameterError("wind_speed_m_s: speeds must be >= 0 m/s")
+
+    def apply_changes(self, changes: dict[str, Any], frame: int) -> None:
+        atm = self.stage.atmosphere
+        if "seeing_arcsec" in changes and float(changes["seeing_arcsec"]) != atm.seeing_arcsec:
+            atm.set_seeing(float(changes["seeing_arcsec"]))
+        if "wind_speed_m_s" in changes or "wind_direction_deg" in changes:
+            values = self.live_values()
+            for i, (speed, direction) in enumerate(zip(values["wind_speed_m_s"], values["wind_direction_deg"])):
+                layer = atm.layers[i]
+                if speed != layer.wind_speed_m_s or direction != layer.wind_direction_deg:
+                    atm.set_wind(i, float(speed), float(direction))
+
+    # --- frames ----------------------------------------------------------------------------------
+    def on_positions(self, frame: int, positions: np.ndarray, received_ns: int) -> None:
+        if self.next_frame is None:
+            self.start_at(max(0, frame - self.delay + 1))
+        self.positions_seen = max(self.positions_seen, frame)
+        if self.pacing == "lockstep":
+            self.release()
+
+    def start_at(self, frame: int) -> None:
+        """Step the atmosphere (same seed) to ``frame`` and make it the next one published."""
+        if frame > 0:
+            self.get_logger().info(f"rejoining the loop at frame {frame}: stepping the atmosphere forward")
+        while self.stage.frame < frame:
+            self.stage.atmosphere.step()
+        self.next_frame = frame
+        self.prepare()
+        self.publish_event("started", frame, pacing=self.pacing)
+
+    def prepare(self) -> None:
+        """Compute the next frame (live changes take effect at its boundary)."""
+        if self.max_frames and self.stage.frame >= self.max_frames:
+            self.ready = None
+            return
+        self.apply_pending(self.stage.frame)
+        self.ready = self.stage.step()
+
+    def publish_ready(self) -> None:
+        started = time.perf_counter()
+        frame = self.ready
+        assert frame is not None
+        self.publish_array("turbulence_opd", frame.frame, frame.opd_nm, ("rows", "columns"))
+        self.publish_array("turbulence_modes", frame.frame, frame.modes_nm, ("modes",))
+        self.frame_done(frame.frame, started)
+        self.next_frame = frame.frame + 1
+        self.prepare()
+        if self.ready is None:
+            self.finish()
+
+    def release(self) -> None:
+        while self.ready is not None and self.ready.frame <= self.positions_seen:
+            self.publish_ready()
+
+    def on_tick(self) -> None:
+        if self.ready is None:
+            return
+        now = time.perf_counter()
+        if self.t0 is None:
+            self.t0 = now - self.ready.frame * self.frame_time_s
+        due = self.t0 + self.ready.frame * self.frame_time_s
+        if now - due > self.frame_time_s:
+            self.missed += 1          # this frame is more than one period late: count it, re-anchor the clock
+            self.t0 = now - self.ready.frame * self.frame_time_s
+        self.publish_ready()
+
+    def extra_diagnostics(self) -> dict[str, Any]:
+        rate = self.config.loop.frame_rate_hz
+        return {"frame_rate_hz": rate}
+
+
+def main(args: list[str] | None = None) -> int:
+    return run_node(TurbulenceSourceNode, args)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,158 @@
+"""The four loop stages as the ROS 2 nodes run them, one per process, and the in-process loop runs them.
+
+Each stage consumes and produces exactly what crosses a topic: float32 arrays tagged with a frame
+index. Running the stages in one process with those float32 hand-overs gives, for a seed, the same
+numbers bit for bit as the node graph in lock-step.
+
+Frame convention: the turbulence of frame ``k`` is measured by the WFS against the mirror shape of
+frame ``k``; the controller's command computed from it carries frame ``k``; the ASM applies it from
+frame ``k + d`` and publishes its positions, forces and shape under frame ``k + d``. The ASM holds a
+flat shape for frames ``0 .. d-1``.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+
+from soul_ao.physics.asm import LimitReport
+from soul_ao.physics.controller import ModalController
+from soul_ao.physics.science import marechal_strehl, SCIENCE_BANDS_NM
+from soul_ao.system import SoulSystem, make_atmosphere, make_controller
+
+log = logging.getLogger(__name__)
+
+
+def transported(array: np.ndarray) -> np.ndarray:
+    """What an array becomes on a Float32MultiArray topic."""
+    return np.asarray(array, dtype=np.float32)
+
+
+def noise_rng(seed: int) -> np.random.Generator:
+    """The detector-noise generator of a run, the same in the WFS node and the in-process loop."""
+    return np.random.default_rng([seed, 0x5750])
+
+
+@dataclass(frozen=True)
+class TurbulenceFrame:
+    """Output of the turbulence source for one frame."""
+
+    frame: int
+    opd_nm: np.ndarray          # float32 (n_pixels, n_pixels), 0 outside the pupil
+    modes_nm: np.ndarray        # float32 (n_modes,), KL coefficients of the OPD
+
+
+class TurbulenceStage:
+    """Frozen-flow atmosphere and its KL coefficients."""
+
+    def __init__(self, system: SoulSystem) -> None:
+        self.system = system
+        self.atmosphere = make_atmosphere(system.config, system.pupil)
+
+    @property
+    def frame(self) -> int:
+        return self.atmosphere.frame
+
+    def step(self) -> TurbulenceFrame:
+        frame = self.atmosphere.frame
+        opd = self.atmosphere.step()
+        opd[~self.system.pupil.mask] = 0.0
+        modes = self.system.basis.project(opd[self.system.pupil.mask])
+        return TurbulenceFrame(frame, transported(opd), transported(modes))
+
+
+@dataclass(frozen=True)
+class WfsFrame:
+    """Output of the WFS camera for one frame."""
+
+    frame: int
+    slopes: np.ndarray                  # float32 (n_slopes,)
+    detector_frame: np.ndarray | None   # float32 (pixels, pixels), pyramid model only
+    residual_modes_nm: np.ndarray       # float32 (n_modes,), true residual KL coefficients
+    residual_rms_nm: float              # modal residual + fitting error, piston excluded
+    strehl: float                       # Marechal estimate at the science wavelength
+
+
+class WfsStage:
+    """The WFS camera: residual of turbulence and mirror -> (detector frame) -> slopes."""
+
+    def __init__(self, system: SoulSystem) -> None:
+        self.system = system
+        self.rng = noise_rng(system.config.seed)
+        self.science_wavelength_nm = SCIENCE_BANDS_NM[system.config.science.band]
+
+    def measure(self, turbulence: TurbulenceFrame, positions_nm: np.ndarray) -> WfsFrame:
+        """Measure one frame; ``positions_nm`` is the mirror of the same frame (float32 from the ASM)."""
+        wfs, mask = self.system.wfs, self.system.pupil.mask
+        opd = turbulence.opd_nm.astype(np.float64)
+        turbulence_modes = turbulence.modes_nm.astype(np.float64)
+        positions = np.asarray(positions_nm, dtype=np.float64)
+        residual_modes = wfs.residual_modes(turbulence_modes, positions)
+        slopes = wfs.measure(opd, positions, self.rng, residual_modes_nm=residual_modes)
+        vector = opd[mask]
+        piston_free = vector - vector.mean()
+        fitting = max(float(piston_free @ piston_free) / vector.size - float(turbulence_modes @ turbulence_modes), 0.0)
+        rms = float(np.sqrt(residual_modes @ residual_modes + fitting))
+        detector = None if wfs.last_frame is None else transported(wfs.last_frame)
+        return WfsFrame(turbulence.frame, transported(slopes), detector, transported(residual_modes), rms,
+                        marechal_strehl(rms, self.science_wavelength_nm))
+
+
+@dataclass(frozen=True)
+class ControllerFrame:
+    """Output of SOUL's RTC for one frame."""
+
+    frame: int
+    modal_measurement_nm: np.ndarray    # float32 B s
+    modal_command_nm: np.ndarray        # float32 m(k)
+    commands_nm: np.ndarray             # float32 c(k) = M m(k), surface positions
+
+
+class ControllerStage:
+    """SOUL's RTC: slopes -> B s -> leaky integrator -> M m."""
+
+    def __init__(self, system: SoulSystem, controller: ModalController | None = None) -> None:
+        self.system = system
+        self.controller = controller or make_controller(system.config, system.basis, system.wfs.interaction)
+
+    def step(self, frame: int, slopes: np.ndarray) -> ControllerFrame:
+        commands = self.controller.step(np.asarray(slopes, dtype=np.float64))
+        return ControllerFrame(frame, transported(self.controller.modal_measurement),
+                               transported(self.controller.modal_command), transported(commands))
+
+
+@dataclass(frozen=True)
+class MirrorFrame:
+    """Output of the ASM: the shape it holds from ``frame`` on."""
+
+    frame: int
+    positions_nm: np.ndarray    # float32 (n_actuators,), surface
+    forces_n: np.ndarray        # float32 (n_actuators,)
+    report: LimitReport | None  # what the safety did (None for the initial flat shape)
+
+
+class AsmStage:
+    """The ASM: command of frame k -> limited shape held from frame k + d."""
+
+    def __init__(self, system: SoulSystem) -> None:
+        self.system = system
+        self.delay = system.config.loop.delay_frames
+
+    def initial(self) -> list[MirrorFrame]:
+        """The flat shape held for frames 0 .. d-1, before any command arrives."""
+        zeros = np.zeros(self.system.asm.n_actuators, dtype=np.float32)
+        return [MirrorFrame(k, zeros, zeros, None) for k in range(self.delay)]
+
+    def command(self, frame: int, commands_nm: np.ndarray) -> MirrorFrame:
+        report = self.system.mirror.apply(frame, np.asarray(commands_nm, dtype=np.float64))
+        return MirrorFrame(frame + self.delay, transported(report.positions_nm), transported(report.forces_n), report)
+
+    def opd_map_nm(self, positions_nm: np.ndarray) -> np.ndarray:
+        """The mirror's OPD as the WFS sees it (float32 map)."""
+        return transported(self.system.asm.opd_map_nm(np.asarray(positions_nm, dtype=np.float64)))
+
+    @property
+    def loop_opened_at_frame(self) -> int | None:
+        return self.system.mirror.opened_at_frame
