@@ -39,11 +39,14 @@ def test_step_matches_closed_form_for_constant_input() -> None:
     u = b @ s
     for k in range(1, 41):
         c = ctrl.step(s)
+    # B and M are applied in float32 (as an RTC does): B s to float32 precision; the recursion on
+    # the measured u is exact in float64.
+    np.testing.assert_allclose(ctrl.modal_measurement, u, rtol=1e-5)
+    measured = np.asarray(ctrl.modal_measurement)
     with np.errstate(divide="ignore", invalid="ignore"):
-        expected = np.where(f == 1, k * g * u, g * u * (1 - f**k) / (1 - f))
+        expected = np.where(f == 1, k * g * measured, g * measured * (1 - f**k) / (1 - f))
     np.testing.assert_allclose(ctrl.modal_command, expected, rtol=1e-12)
-    np.testing.assert_allclose(ctrl.modal_measurement, u, rtol=1e-12)
-    np.testing.assert_allclose(c, m2c @ expected, rtol=1e-12)
+    np.testing.assert_allclose(c, m2c @ expected, rtol=1e-5)
 
 
 def test_gains_apply_per_mode_and_scale() -> None:
@@ -52,7 +55,8 @@ def test_gains_apply_per_mode_and_scale() -> None:
     ctrl, b, _ = _controller(g, 1.0, gain_scale=0.5)
     s = np.ones(N_SLOPES)
     ctrl.step(s)
-    np.testing.assert_allclose(ctrl.modal_command, 0.5 * g * (b @ s), rtol=1e-12)
+    np.testing.assert_allclose(ctrl.modal_command, 0.5 * g * np.asarray(ctrl.modal_measurement), rtol=1e-12)
+    np.testing.assert_allclose(ctrl.modal_measurement, b @ s, rtol=1e-5)      # B in float32
 
 
 def test_uncontrolled_modes_and_open_loop() -> None:
@@ -64,10 +68,10 @@ def test_uncontrolled_modes_and_open_loop() -> None:
     ctrl.open_loop()
     c = ctrl.step(s)
     assert np.all(c == 0) and np.all(ctrl.modal_command == 0)
-    np.testing.assert_allclose(ctrl.modal_measurement, b @ s)  # B s is still computed
+    np.testing.assert_allclose(ctrl.modal_measurement, b @ s, rtol=1e-5)  # B s is still computed
     ctrl.close_loop()
     ctrl.step(s)
-    np.testing.assert_allclose(ctrl.modal_command[:4], 0.3 * (b @ s)[:4])
+    np.testing.assert_allclose(ctrl.modal_command[:4], 0.3 * (b @ s)[:4], rtol=1e-5)
     ctrl.reset()
     assert np.all(ctrl.modal_command == 0)
 

@@ -26,14 +26,14 @@ def run(system, frames, discard, controller=None):
 def test_bright_star_closes_the_loop(bright):
     """With R = 9 the H-band SR is high, and bounded by the mirror's fitting error.
 
-    The mirror cannot make shapes beyond its 600 KL modes; that fitting error alone (~125 nm rms
-    here) limits H-band SR to ~0.8 (Marechal), so the closed-loop SR must fall between 0.6 and that
+    The mirror cannot make shapes beyond its 600 KL modes; that fitting error alone (~80 nm rms
+    here) limits H-band SR to ~0.9 (Marechal), so the closed-loop SR must fall between 0.7 and that
     bound, while the open loop's SR is below 1%.
     """
     loop, summary = run(bright, 600, 200)
     fitting_rms = np.sqrt(loop.stats.fitting_sq_nm2 / loop.stats.frames)
     bound = marechal_strehl(fitting_rms, 1650.0)
-    assert 0.6 < summary.long_exposure_strehl <= bound * 1.05
+    assert 0.7 < summary.long_exposure_strehl <= bound * 1.05
     assert summary.marechal_strehl == pytest.approx(summary.long_exposure_strehl, abs=0.08)
     turbulence_rms = np.sqrt(loop.stats.turbulence_sq_nm2.sum() / loop.stats.frames)
     assert marechal_strehl(turbulence_rms, 1650.0) < 0.01          # open loop
@@ -89,3 +89,49 @@ def test_faint_star_leaky_integrator_beats_pure_integrator(cache):
     assert leaky_high < pure_high
     assert leaky_summary.force_rms_n < 0.97 * pure_summary.force_rms_n       # measured: -5% rms, -10% power
     assert leaky_summary.long_exposure_strehl >= pure_summary.long_exposure_strehl
+
+
+def test_diffractive_pyramid_closes_the_loop(cache):
+    """The science-grade model: the diffractive pyramid closes the loop on a bright star, with a
+    larger residual than the linear model (optical gain loss and aliasing, which it leaves out)."""
+    config = load_config(overrides=["wfs.model=pyramid"])
+    system = SoulSystem.build(config, cache)
+    loop, summary = run(system, 120, 60)
+    fast_loop, fast_summary = run(SoulSystem.build(load_config(), cache), 120, 60)
+    assert summary.long_exposure_strehl > 0.55
+    assert summary.residual_rms_nm > fast_summary.residual_rms_nm
+
+
+def test_shack_hartmann_closes_the_loop(cache):
+    """A geometric 40x40 Shack-Hartmann (4 phase samples per sub-aperture) closes the loop too."""
+    config = load_config(overrides=["wfs.model=shack_hartmann", "wfs.pixels_per_subaperture=4"])
+    system = SoulSystem.build(config, cache)
+    loop, summary = run(system, 250, 100)
+    turbulence_rms = np.sqrt(loop.stats.turbulence_sq_nm2.sum() / loop.stats.frames)
+    assert summary.residual_rms_nm < 0.1 * turbulence_rms
+    assert summary.long_exposure_strehl > 0.4
+
+
+def test_controller_refuses_bad_input_and_keeps_its_state(bright):
+    """Wrong slope count, NaN slopes and NaN gains are refused naming the problem; nothing changes."""
+    from soul_ao.errors import NonFiniteError, ParameterError, ShapeError
+
+    loop = LockstepLoop(bright)
+    for _ in range(5):
+        loop.step()
+    controller = loop.controller
+    before = controller.modal_command.copy()
+    gains = controller.gain.copy()
+    with pytest.raises(ShapeError, match="slopes"):
+        controller.step(np.zeros(10))
+    nan_slopes = np.zeros(controller.n_slopes)
+    nan_slopes[3] = np.nan
+    with pytest.raises(NonFiniteError):
+        controller.step(nan_slopes)
+    bad = gains.copy()
+    bad[7] = np.nan
+    with pytest.raises(ParameterError):
+        controller.set_gains(gain=bad)
+    with pytest.raises(ParameterError):
+        controller.set_gains(gain=gains[:10])
+    assert np.array_equal(controller.modal_command, before) and np.array_equal(controller.gain, gains)

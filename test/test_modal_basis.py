@@ -42,7 +42,7 @@ def test_lbt672_geometry(pupil):
     x, y = ring_layout(672, 8.222, 0.111)
     r = np.hypot(x, y)
     assert x.size == 672
-    assert r.min() > 0.111 * 8.222 / 2 and r.max() < 8.222 / 2       # inside the annulus
+    assert r.min() == pytest.approx(0.111 * 8.222 / 2) and r.max() == pytest.approx(8.222 / 2)  # edge to edge
     assert np.unique(np.round(r, 6)).size == 14                       # 14 rings, as LBT672
 
 

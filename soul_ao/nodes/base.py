@@ -135,6 +135,14 @@ class LoopNode(Node):
         self.process_ms = LatencyWindow()
         self._diag_t0 = time.monotonic()
         self._diag_frames0 = 0
+
+    def start_timers(self) -> None:
+        """Create the node's timers; called by :func:`run_node` just before spinning.
+
+        (Kilted's EventsExecutor stops a timer that is several periods overdue when spinning starts,
+        as one created before a slow start-up is: so timers are created at the last moment.)
+        """
+        self._diag_t0 = time.monotonic()
         self.create_timer(DIAGNOSTICS_PERIOD_S, self.publish_diagnostics)
 
     # --- parameters ------------------------------------------------------------------------------
@@ -330,6 +338,7 @@ def run_node(node_class: type[LoopNode], args: Sequence[str] | None = None) -> i
         node = node_class()
         executor = EventsExecutor()
         executor.add_node(node)
+        node.start_timers()
         executor.spin_until_future_complete(node.finished)
         if node.finished.done():
             node.wait_all_acked()

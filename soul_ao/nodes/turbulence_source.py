@@ -59,10 +59,13 @@ class TurbulenceSourceNode(LoopNode):
         self.frame_time_s = self.config.loop.frame_time_s
         self.subscribe_array("actuator_positions", (self.system.asm.n_actuators,), self.on_positions)
         self.t0: float | None = None
-        if self.pacing == "realtime":
-            self.timer = self.create_timer(self.frame_time_s, self.on_tick)
         self.get_logger().info(f"turbulence source ready ({self.pacing}, {self.config.loop.frame_rate_hz:g} Hz, "
                                f"seeing {atm.seeing_arcsec}\")")
+
+    def start_timers(self) -> None:
+        super().start_timers()
+        if self.pacing == "realtime":
+            self.timer = self.create_timer(self.frame_time_s, self.on_tick)
 
     # --- parameters ------------------------------------------------------------------------------
     def validate_changes(self, changes: dict[str, Any], merged: dict[str, Any]) -> None:

@@ -1,7 +1,7 @@
 """The adaptive secondary mirror (ASM): LBT672's actuator geometry, influence functions, stiffness.
 
 Geometry: LBT672's 672 voice-coil actuators sit on concentric rings over the annular pupil. We place
-them on 14 rings evenly spaced in radius between the central obscuration and the pupil edge, with
+them on 14 rings evenly spaced in radius from the central obscuration's edge to the pupil edge, with
 actuator counts proportional to the ring radius (a documented approximation of the real layout,
 which also has 14 rings; counts and radii differ by a few per cent).
 
@@ -35,8 +35,9 @@ def ring_layout(n_actuators: int, pupil_diameter_m: float, obscuration: float,
                 n_rings: int = N_RINGS) -> tuple[np.ndarray, np.ndarray]:
     """Actuator x, y in m on the pupil: rings evenly spaced in radius, counts proportional to radius."""
     r_in, r_out = obscuration * pupil_diameter_m / 2, pupil_diameter_m / 2
-    pitch = (r_out - r_in) / n_rings
-    radii = r_in + pitch * (np.arange(n_rings) + 0.5)
+    # The first ring on the obscuration's edge, the last on the pupil's edge: as on LBT672, whose
+    # outer actuators reach the edge of the optical pupil, the mirror then controls the edge too.
+    radii = np.linspace(r_in, r_out, n_rings)
     counts = np.floor(n_actuators * radii / radii.sum()).astype(int)
     # Hand the rounding remainder to the outer rings, which have the longest circumference.
     counts[np.argsort(-radii)[: n_actuators - counts.sum()]] += 1
@@ -90,7 +91,7 @@ class AdaptiveSecondary:
     @property
     def pitch_m(self) -> float:
         """Radial ring spacing on the pupil in m (the nominal actuator pitch)."""
-        return (1 - self.pupil.obscuration) * self.pupil.diameter_m / 2 / N_RINGS
+        return (1 - self.pupil.obscuration) * self.pupil.diameter_m / 2 / (N_RINGS - 1)
 
     def _bending_stiffness(self, alpha_pupil_per_m2: float) -> np.ndarray:
         """K_ij = D * int lap(phi_i) lap(phi_j) dA on the shell, closed form for Gaussians on the plane.

@@ -26,7 +26,7 @@ from soul_ao.physics.pupil import Pupil
 
 log = logging.getLogger(__name__)
 
-CACHE_FORMAT = 2                       # bump when the meaning of cached arrays changes
+CACHE_FORMAT = 3                       # bump when the meaning of cached arrays changes
 
 
 def interaction_matrix(sense: Callable[[np.ndarray], np.ndarray], basis: ModalBasis, pupil: Pupil,

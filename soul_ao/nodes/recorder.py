@@ -1,0 +1,459 @@
+"""``recorder``: record every topic of the ROS graph into a rosbag2 MCAP bag, as ``ros2 bag record -s mcap``.
+
+Usage: ``ros2 run soul_ao recorder [-o BAG] [--include RE] [--exclude RE] [--max-bag-size BYTES]
+[--max-bag-duration S] [--compression none|zstd] [--stop-after S] [--ros-args ...]``; every option is
+also a ROS parameter of the same name (``output``, ``include``, ``exclude``, ``max_bag_size``,
+``max_bag_duration``, ``compression``, ``stop_after``, ``discovery_period``, ``qos_depth``,
+``chunk_size``); a command-line option wins over a parameter file.
+
+- Topics are discovered every ``discovery_period`` s (0.5 s): topics that appear later are recorded
+  too. ``/rosout`` and ``/parameter_events`` are always recorded (unless ``--exclude`` names them);
+  other topics pass the ``include``/``exclude`` regular expressions (``re.search`` on the full name);
+  hidden topics (a name part starting with ``_``) are skipped.
+- Subscriptions are raw: the CDR bytes received are written as they are, never re-encoded. log
+  time is the DDS receive time, publish time the source timestamp (rmw message info). The recorder
+  takes messages in its own wait-set loop, draining every ready subscription per wake-up: rclpy's
+  EventsExecutor cannot deliver message info in Kilted, and the SingleThreadedExecutor is too slow.
+- QoS: keep-last ``qos_depth`` (default 10,000, 10 s at 1 kHz), reliable unless every publisher is
+  best-effort, transient-local when every publisher is (so a late recorder still gets the loop
+  topics' last frames). The publishers' offered QoS are stored in the channel metadata.
+- Types: any type whose definition is in ``msg_defs/`` or in rosbags' Kilted typestore and whose
+  Python message class imports; any other type is skipped with a warning naming topic and type.
+- At stop (SIGINT, SIGTERM, ``stop_after``) the bag is finished (summary, ``metadata.yaml``) and a
+  report is printed per topic: messages recorded and, for frame-convention topics, frames published
+  (last - first + 1 of the frame index), missing and repeated frames. The report is also stored in
+  ``metadata.yaml`` ``custom_data`` (key ``soul_ao.recorder.report``, YAML).
+- A path that cannot be created or written, or a write that fails (disk full), stops the recorder at
+  once with exit code 2 and a message naming the file; what was written before stays readable
+  (``soul-ao bag repair``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import re
+import signal
+import sys
+import time
+from dataclasses import dataclass, field
+from datetime import datetime
+from pathlib import Path
+from typing import Any, Sequence
+
+import yaml
+
+from soul_ao.bag import schemas
+from soul_ao.bag.writer import BagWriter, qos_profile
+from soul_ao.errors import BagError, SoulAOError
+from soul_ao.nodes.messages import FrameTracker
+
+SYSTEM_TOPICS = ("/rosout", "/parameter_events")
+DEFAULT_QOS_DEPTH = 10_000
+REPORT_KEY = "soul_ao.recorder.report"
+
+
+def default_output() -> str:
+    """``bags/soul_<YYYYmmdd_HHMMSS>`` relative to the working directory."""
+    return str(Path("bags") / f"soul_{datetime.now().strftime('%Y%m%d_%H%M%S')}")
+
+
+def frame_of_cdr(data: bytes) -> int | None:
+    """Frame index of a soul_ao Float32MultiArray from its CDR bytes (label of dim[0]), or None.
+
+    Cheap: reads the first label only (offset 12, after header, dim count and string length).
+    """
+    if len(data) < 16 or data[:2] != b"\x00\x01" or data[4:8] == b"\x00\x00\x00\x00":
+        return None
+    n = int.from_bytes(data[8:12], "little")
+    label = data[12 : 12 + n - 1]
+    if not label.startswith(b"frame="):
+        return None
+    try:
+        return int(label[6:])
+    except ValueError:
+        return None
+
+
+@dataclass
+class TopicStats:
+    """What the recorder saw on one topic."""
+
+    name: str
+    type_name: str
+    recorded: int = 0
+    bytes: int = 0
+    tracker: FrameTracker | None = None
+
+    def row(self) -> dict[str, Any]:
+        """One report row: recorded, published (frame index), missing, repeated."""
+        out: dict[str, Any] = {"topic": self.name, "type": self.type_name, "recorded": self.recorded, "bytes": self.bytes}
+        t = self.tracker
+        if t is not None and t.first_frame is not None and t.last_frame is not None:
+            out.update(
+                first_frame=t.first_frame,
+                last_frame=t.last_frame,
+                published=t.last_frame - t.first_frame + 1,
+                missing=t.missing,
+                repeated=t.repeated,
+                out_of_order=t.out_of_order,
+            )
+        return out
+
+
+@dataclass
+class RecorderOptions:
+    """Recorder settings (see the module docstring)."""
+
+    output: str = ""
+    include: str = ""
+    exclude: str = ""
+    max_bag_size: int = 0
+    max_bag_duration: float = 0.0
+    compression: str = "none"
+    stop_after: float = 0.0
+    discovery_period: float = 0.5
+    qos_depth: int = DEFAULT_QOS_DEPTH
+    chunk_size: int = 768 * 1024
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+def format_report(rows: Sequence[dict[str, Any]]) -> str:
+    """A plain-text table of the per-topic report."""
+    table = [("topic", "recorded", "published", "missing", "repeated", "type")]
+    for r in rows:
+        table.append(
+            (
+                r["topic"],
+                str(r["recorded"]),
+                str(r.get("published", "n/a")),
+                str(r.get("missing", "n/a")),
+                str(r.get("repeated", "n/a")),
+                r["type"],
+            )
+        )
+    widths = [max(len(row[i]) for row in table) for i in range(len(table[0]))]
+    return "\n".join("  ".join(c.ljust(w) for c, w in zip(row, widths)).rstrip() for row in table)
+
+
+def _duration_dict(d: Any) -> dict[str, int]:
+    ns = int(d.nanoseconds) if hasattr(d, "nanoseconds") else 0
+    if ns <= 0 or ns >= 9223372036854775807:
+        return {"sec": 9223372036, "nsec": 854775807}
+    return {"sec": ns // 1_000_000_000, "nsec": ns % 1_000_000_000}
+
+
+def qos_to_dict(qos: Any) -> dict[str, Any]:
+    """rclpy QoSProfile -> rosbag2 version-9 offered QoS mapping."""
+    def name(policy: Any) -> str:
+        return str(policy.name).lower() if hasattr(policy, "name") else str(policy)
+
+    out = qos_profile(
+        history=name(qos.history),
+        depth=int(qos.depth),
+        reliability=name(qos.reliability),
+        durability=name(qos.durability),
+        liveliness=name(qos.liveliness),
+        avoid_ros_namespace_conventions=bool(qos.avoid_ros_namespace_conventions),
+    )
+    out["deadline"] = _duration_dict(qos.deadline)
+    out["lifespan"] = _duration_dict(qos.lifespan)
+    out["liveliness_lease_duration"] = _duration_dict(qos.liveliness_lease_duration)
+    return out
+
+
+def type_support(type_name: str) -> tuple[type, str, str | None]:
+    """(message class, ros2msg definition, RIHS01 hash or None) of ``type_name``.
+
+    The definition comes from ``msg_defs/`` first, else from rosbags' Kilted typestore.
+
+    Raises:
+        BagError: no definition, or no importable Python class, for the type.
+    """
+    type_name = schemas.normalize_type(type_name)
+    pkg, ns, name = type_name.split("/")
+    try:
+        cls = getattr(importlib.import_module(f"{pkg}.{ns}"), name)
+    except (ImportError, AttributeError) as err:
+        raise BagError(f"type {type_name}: no Python message class ({err})") from err
+    try:
+        return cls, schemas.message_definition(type_name), schemas.type_hash(type_name)
+    except BagError:
+        pass
+    try:
+        from rosbags.typesys import Stores, get_typestore
+
+        store = get_typestore(Stores.ROS2_KILTED)
+        text, _ = store.generate_msgdef(type_name, ros_version=2)
+        digest = store.hash_rihs01(type_name)
+    except Exception as err:  # rosbags raises its own errors for unknown types
+        raise BagError(f"type {type_name}: no definition in msg_defs/ nor in rosbags' typestore ({err})") from err
+    return cls, text, digest
+
+
+class Recorder:
+    """The recorder node: an rclpy Node, raw subscriptions, a :class:`BagWriter` and a take loop.
+
+    Raises (at construction):
+        BagError: the bag path cannot be created.
+    """
+
+    def __init__(self, options: RecorderOptions, node: Any) -> None:
+        self.options = options
+        self.node = node
+        self.log = node.get_logger()
+        self._include = re.compile(options.include) if options.include else None
+        self._exclude = re.compile(options.exclude) if options.exclude else None
+        self.output = options.output or default_output()
+        self.writer = BagWriter(
+            self.output,
+            max_bag_size_bytes=options.max_bag_size,
+            max_bag_duration_s=options.max_bag_duration,
+            compression=options.compression,
+            chunk_size=options.chunk_size,
+        )
+        self.stats: dict[str, TopicStats] = {}
+        self.subscriptions: dict[str, Any] = {}
+        self._skipped: set[str] = set()
+        self._wait_set: Any = None
+        self._stop = False
+        self.error: BaseException | None = None
+
+    # -- discovery -------------------------------------------------------------------------------
+    def wanted(self, topic: str) -> bool:
+        """True when ``topic`` passes the filters (system topics always, unless excluded)."""
+        if self._exclude is not None and self._exclude.search(topic):
+            return False
+        if topic in SYSTEM_TOPICS:
+            return True
+        if any(part.startswith("_") for part in topic.split("/")):
+            return False
+        return self._include is None or bool(self._include.search(topic))
+
+    def discover(self) -> int:
+        """Subscribe to every new wanted topic; return how many were added."""
+        from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+        added = 0
+        for topic, types in self.node.get_topic_names_and_types():
+            if topic in self.subscriptions or topic in self._skipped or not self.wanted(topic):
+                continue
+            type_name = types[0]
+            if len(types) > 1:
+                self.log.warning(f"topic {topic} has several types {types}; recording {type_name}")
+            try:
+                cls, definition, digest = type_support(type_name)
+            except BagError as err:
+                self._skipped.add(topic)
+                self.log.warning(f"not recording topic {topic}: {err}")
+                continue
+            infos = self.node.get_publishers_info_by_topic(topic)
+            if not infos and topic not in SYSTEM_TOPICS:
+                continue  # only subscribers so far: wait for a publisher (its QoS is needed)
+            offered = [qos_to_dict(i.qos_profile) for i in infos]
+            hashes = {str(i.topic_type_hash) for i in infos if str(getattr(i, "topic_type_hash", "")).startswith("RIHS01_")}
+            if len(hashes) == 1:
+                digest = hashes.pop()
+            best_effort = bool(infos) and all(i.qos_profile.reliability == ReliabilityPolicy.BEST_EFFORT for i in infos)
+            latched = bool(infos) and all(i.qos_profile.durability == DurabilityPolicy.TRANSIENT_LOCAL for i in infos)
+            qos = QoSProfile(
+                history=HistoryPolicy.KEEP_LAST,
+                depth=self.options.qos_depth,
+                reliability=ReliabilityPolicy.BEST_EFFORT if best_effort else ReliabilityPolicy.RELIABLE,
+                durability=DurabilityPolicy.TRANSIENT_LOCAL if latched else DurabilityPolicy.VOLATILE,
+            )
+            self.writer.add_topic(topic, type_name, qos_profiles=offered or [qos_profile()], type_hash=digest or None,
+                                  definition=definition)
+            stats = TopicStats(topic, schemas.normalize_type(type_name))
+            if stats.type_name == schemas.FLOAT32_MULTI_ARRAY:
+                stats.tracker = FrameTracker(topic)
+            self.stats[topic] = stats
+            self.subscriptions[topic] = self.node.create_subscription(cls, topic, lambda _msg: None, qos, raw=True)
+            self.log.info(f"recording {topic} ({type_name})")
+            added += 1
+        if added:
+            self._wait_set = None
+        return added
+
+    # -- the take loop ---------------------------------------------------------------------------
+    def stop(self, *_: Any) -> None:
+        """Ask the take loop to finish (signal handler)."""
+        self._stop = True
+
+    def _make_wait_set(self) -> Any:
+        from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
+
+        ws = _rclpy.WaitSet(len(self.subscriptions), 0, 0, 0, 0, 0, self.node.context.handle)
+        return ws
+
+    def _take(self, topic: str, sub: Any) -> int:
+        """Write every message waiting on ``sub``; return how many."""
+        stats = self.stats[topic]
+        write = self.writer.write
+        n = 0
+        with sub.handle:
+            while True:
+                taken = sub.handle.take_message(sub.msg_type, True)
+                if taken is None:
+                    return n
+                data, info = taken
+                log_ns = info.get("received_timestamp") or time.time_ns()
+                pub_ns = info.get("source_timestamp") or log_ns
+                seq = int(info.get("publication_sequence_number") or 0) & 0xFFFFFFFF
+                write(topic, data, log_ns, pub_ns, seq)
+                stats.recorded += 1
+                stats.bytes += len(data)
+                if stats.tracker is not None:
+                    frame = frame_of_cdr(data)
+                    if frame is not None:
+                        stats.tracker.observe(frame)
+                n += 1
+
+    def spin(self) -> None:
+        """Discover and record until :meth:`stop`, ``stop_after`` or a write error (re-raised)."""
+        start = time.monotonic()
+        next_discovery = 0.0
+        self.discover()
+        print(f"recorder: recording to {self.output}", flush=True)
+        while not self._stop:
+            now = time.monotonic()
+            if self.options.stop_after > 0 and now - start >= self.options.stop_after:
+                break
+            if now >= next_discovery:
+                self.discover()
+                next_discovery = now + self.options.discovery_period
+            if not self.subscriptions:
+                time.sleep(0.05)
+                continue
+            if self._wait_set is None:
+                self._wait_set = self._make_wait_set()
+            ws = self._wait_set
+            ws.clear_entities()
+            by_pointer = {}
+            for topic, sub in self.subscriptions.items():
+                ws.add_subscription(sub.handle)
+                by_pointer[sub.handle.pointer] = (topic, sub)
+            with self.node.context.handle:
+                ws.wait(50_000_000)  # 50 ms: signals and discovery are served at least this often
+            for pointer in ws.get_ready_entities("subscription"):
+                topic, sub = by_pointer[pointer]
+                self._take(topic, sub)
+
+    def drain(self) -> None:
+        """Write what is still queued (after stop, before closing the bag)."""
+        for topic, sub in self.subscriptions.items():
+            self._take(topic, sub)
+
+    # -- report ------------------------------------------------------------------------------------
+    def report_rows(self) -> list[dict[str, Any]]:
+        return [s.row() for s in sorted(self.stats.values(), key=lambda s: s.name)]
+
+    def close(self) -> list[dict[str, Any]]:
+        """Finish the bag (metadata.yaml with the report in custom_data); return the report rows."""
+        rows = self.report_rows()
+        self.writer.custom_data[REPORT_KEY] = yaml.safe_dump(rows, sort_keys=False)
+        self.writer.close()
+        return rows
+
+
+def build_arg_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="recorder", description="record every ROS topic into a rosbag2 MCAP bag")
+    p.add_argument("-o", "--output", help="bag directory to create (default bags/soul_<timestamp>)")
+    p.add_argument("--include", help="record only topics matching this regular expression (re.search)")
+    p.add_argument("--exclude", help="do not record topics matching this regular expression")
+    p.add_argument("--max-bag-size", type=int, help="split: start a new .mcap file at this size [bytes]")
+    p.add_argument("--max-bag-duration", type=float, help="split: start a new file after this duration [s]")
+    p.add_argument("--compression", choices=("none", "zstd"), help="MCAP chunk compression")
+    p.add_argument("--stop-after", type=float, help="stop recording after this many seconds (0: never)")
+    p.add_argument("--qos-depth", type=int, help=f"subscription history depth (default {DEFAULT_QOS_DEPTH})")
+    p.add_argument("--chunk-size", type=int, help="MCAP chunk size [bytes] (a SIGKILL loses at most one chunk)")
+    return p
+
+
+_PARAMS: dict[str, Any] = {
+    "output": "",
+    "include": "",
+    "exclude": "",
+    "max_bag_size": 0,
+    "max_bag_duration": 0.0,
+    "compression": "none",
+    "stop_after": 0.0,
+    "discovery_period": 0.5,
+    "qos_depth": DEFAULT_QOS_DEPTH,
+    "chunk_size": 768 * 1024,
+}
+
+
+def options_from_node(node: Any) -> RecorderOptions:
+    """Declare the recorder's parameters on ``node`` and read them into :class:`RecorderOptions`."""
+    values = {}
+    for name, default in _PARAMS.items():
+        values[name] = node.declare_parameter(name, default).value
+    opts = RecorderOptions(**values)
+    if opts.compression not in ("none", "zstd"):
+        raise BagError(f"parameter compression must be 'none' or 'zstd', got {opts.compression!r}")
+    if opts.qos_depth < 1:
+        raise BagError(f"parameter qos_depth must be >= 1, got {opts.qos_depth}")
+    if opts.discovery_period <= 0:
+        raise BagError(f"parameter discovery_period must be > 0 s, got {opts.discovery_period}")
+    for key in ("include", "exclude"):
+        try:
+            re.compile(getattr(opts, key))
+        except re.error as err:
+            raise BagError(f"parameter {key}: bad regular expression {getattr(opts, key)!r}: {err}") from err
+    return opts
+
+
+def main(args: Sequence[str] | None = None) -> int:
+    """Entry point of ``ros2 run soul_ao recorder``; returns (and exits with) the exit code."""
+    import rclpy
+    from rclpy.node import Node
+    from rclpy.parameter import Parameter
+    from rclpy.signals import SignalHandlerOptions
+    from rclpy.utilities import remove_ros_args
+
+    argv = list(sys.argv if args is None else args)
+    cli = build_arg_parser().parse_args(remove_ros_args(argv)[1:])
+    overrides = [
+        Parameter(key, value=value)
+        for key, value in vars(cli).items()
+        if value is not None
+    ]
+    rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
+    node = None
+    recorder: Recorder | None = None
+    code = 0
+    try:
+        node = Node("recorder", parameter_overrides=overrides)
+        recorder = Recorder(options_from_node(node), node)
+        signal.signal(signal.SIGINT, recorder.stop)
+        signal.signal(signal.SIGTERM, recorder.stop)
+        try:
+            recorder.spin()
+            recorder.drain()
+        except SoulAOError as err:
+            recorder.error = err
+            print(f"recorder: error: {err}", file=sys.stderr, flush=True)
+            code = 2
+        try:
+            rows = recorder.close()
+        except SoulAOError as err:
+            print(f"recorder: error: {err}", file=sys.stderr, flush=True)
+            return 2
+        print(f"recorder: bag {recorder.output} closed", flush=True)
+        print(format_report(rows), flush=True)
+        lost = [r["topic"] for r in rows if r.get("missing")]
+        if lost:
+            print(f"recorder: frames missing on {', '.join(lost)}", file=sys.stderr, flush=True)
+    except SoulAOError as err:
+        print(f"recorder: error: {err}", file=sys.stderr, flush=True)
+        code = 2
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return code
+
+
+if __name__ == "__main__":
+    sys.exit(main())
