@@ -190,6 +190,8 @@ class BagSummary:
     psd_f_hz: np.ndarray | None = None
     residual_psd: np.ndarray | None = None
     rtf2: np.ndarray | None = None
+    pol_psd: np.ndarray | None = None
+    groups: list[slice] = field(default_factory=list)
     force_power: float | None = None
     forces: np.ndarray | None = None
     strehl: np.ndarray | None = None
@@ -217,6 +219,7 @@ def summarize_arrays(
     frames = np.arange(n, dtype=np.int64) if frames is None else np.asarray(frames, np.int64)
     f, psd = modal_psd(r, frame_rate_hz, nperseg=nperseg)
     out = BagSummary(
+        groups=list(groups) if groups is not None else mode_groups(r.shape[1]),
         frame_rate_hz=frame_rate_hz,
         delay_frames=delay_frames,
         frames=frames,
@@ -229,7 +232,9 @@ def summarize_arrays(
         pol = pseudo_open_loop(r, modal_commands, delay_frames)
         out.pol_rms_nm = np.sqrt(modal_variance(pol))
         grp = list(groups) if groups is not None else mode_groups(r.shape[1])
+        out.groups = grp
         _, out.rtf2 = rejection_transfer(r[delay_frames:], pol, frame_rate_hz, grp, nperseg=nperseg)
+        _, out.pol_psd = modal_psd(pol, frame_rate_hz, nperseg=nperseg)
     if forces is not None:
         fr = _as_series("forces", forces)
         if fr.shape[0] != n:
@@ -255,12 +260,19 @@ def summarize_bag(
     wavelength_nm: float = 1650.0,
     groups: Sequence[slice] | None = None,
     nperseg: int = 256,
+    first_frame: int | None = None,
+    last_frame: int | None = None,
+    longest_run: bool = False,
 ) -> BagSummary:
     """Read a bag, align its topics by frame index (intersection of frames) and summarize it.
 
+    ``first_frame``/``last_frame`` (inclusive) restrict the analysis to a frame window (e.g. after
+    a gain change).
+
     The residual topic is required; commands, forces and SR are used when present. Frames missing
     in any topic are reported in ``summary.gaps``; the commands must cover every frame of the
-    residual range used (POL needs consecutive frames), else BagError names the gap.
+    residual range used (POL needs consecutive frames), else BagError names the gap; with
+    ``longest_run`` the longest run of consecutive frames is analysed instead (``summary.frames``).
 
     Raises:
         BagError: the bag or the residual topic is missing, or the command frames have gaps.
@@ -279,6 +291,10 @@ def summarize_bag(
     common = series["residual"].frames
     for s in series.values():
         common = np.intersect1d(common, s.frames, assume_unique=True)
+    if first_frame is not None:
+        common = common[common >= first_frame]
+    if last_frame is not None:
+        common = common[common <= last_frame]
     if common.size < 2:
         raise BagError(f"bag {path}: fewer than 2 frames common to topics {[s.topic for s in series.values()]}")
     gaps = {s.topic: s.missing_frames for s in series.values()}
@@ -294,13 +310,22 @@ def summarize_bag(
         idx = np.searchsorted(s.frames, common)
         return s.data[idx].reshape(common.size, -1)
 
-    commands = pick("commands")
-    if commands is not None and np.any(np.diff(common) != 1):
+    if "commands" in series and np.any(np.diff(common) != 1) and not longest_run:
         holes = common[:-1][np.diff(common) != 1]
         raise BagError(
             f"bag {path}: frames are not consecutive after frame(s) {holes[:10].tolist()}; "
-            "pseudo-open-loop needs every frame"
+            "pseudo-open-loop needs every frame (longest_run=True analyses the longest run without gap)"
         )
+    if "commands" in series and np.any(np.diff(common) != 1):
+        # POL and PSDs need consecutive frames: keep the longest run without a gap (gaps reported).
+        breaks = np.flatnonzero(np.diff(common) != 1)
+        starts = np.concatenate([[0], breaks + 1])
+        stops = np.concatenate([breaks + 1, [common.size]])
+        best = int(np.argmax(stops - starts))
+        if stops[best] - starts[best] < 2:
+            raise BagError(f"bag {path}: no two consecutive frames common to {[s.topic for s in series.values()]}")
+        common = common[starts[best] : stops[best]]
+    commands = pick("commands")
     summary = summarize_arrays(
         residual_modes=pick("residual"),
         frame_rate_hz=frame_rate_hz,
@@ -315,6 +340,71 @@ def summarize_bag(
     )
     summary.gaps = gaps
     return summary
+
+
+def pol_psd(summary_pol: np.ndarray, frame_rate_hz: float, *, nperseg: int = 256) -> tuple[np.ndarray, np.ndarray]:
+    """Welch PSD of POL modal turbulence (alias of :func:`modal_psd`, for clarity at call sites)."""
+    return modal_psd(summary_pol, frame_rate_hz, nperseg=nperseg)
+
+
+def theoretical_group_rtf2(
+    freq_hz: np.ndarray,
+    gain: np.ndarray,
+    forgetting_factor: np.ndarray,
+    pol_psd_modes: np.ndarray,
+    groups: Sequence[slice],
+    frame_rate_hz: float,
+    delay_frames: float,
+) -> np.ndarray:
+    """Theoretical |RTF|^2 of each mode group, weighted as the measurement is.
+
+    The measured group figure is sum_m PSD_res,m / sum_m PSD_pol,m; with PSD_res,m = |RTF_m|^2
+    PSD_pol,m the theory is sum_m |RTF_m|^2 PSD_pol,m / sum_m PSD_pol,m, where RTF_m is the
+    leaky integrator's rejection for mode m's (g, f) (:func:`soul_ao.physics.transfer.rejection_tf`).
+
+    Args:
+        freq_hz: (n_f,) frequencies in Hz.
+        gain, forgetting_factor: per-mode effective gain and f (n_modes,).
+        pol_psd_modes: (n_f, n_modes) POL PSD used as weights.
+
+    Returns:
+        (n_f, n_groups) |RTF|^2.
+    """
+    from soul_ao.physics.transfer import LoopModel, rejection_tf
+
+    g = np.asarray(gain, np.float64)
+    f = np.asarray(forgetting_factor, np.float64)
+    w = np.asarray(pol_psd_modes, np.float64)
+    n = w.shape[1]
+    if g.size < n or f.size < n:
+        raise ShapeError(f"gain ({g.size}) / forgetting_factor ({f.size}) shorter than the {n} modes analysed")
+    loop = LoopModel(frame_rate_hz=frame_rate_hz, delay_frames=float(delay_frames))
+    rtf2 = np.abs(rejection_tf(np.asarray(freq_hz)[:, None], g[None, :n], f[None, :n], loop)) ** 2
+    out = np.empty((w.shape[0], len(groups)))
+    for i, grp in enumerate(groups):
+        den = w[:, grp].sum(axis=1)
+        out[:, i] = (rtf2[:, grp] * w[:, grp]).sum(axis=1) / np.where(den > 0, den, np.nan)
+    return out
+
+
+def rejection_crossover_hz(freq_hz: np.ndarray, rtf2: np.ndarray) -> float:
+    """Lowest frequency (Hz, linear interpolation) where |RTF|^2 reaches 1 (0 dB), nan if never."""
+    x = np.asarray(rtf2, np.float64)
+    f = np.asarray(freq_hz, np.float64)
+    above = np.flatnonzero((x[1:] >= 1.0) & (x[:-1] < 1.0))
+    if above.size == 0:
+        return float("nan")
+    i = above[0]
+    return float(f[i] + (1.0 - x[i]) * (f[i + 1] - f[i]) / (x[i + 1] - x[i]))
+
+
+def median_frequency_hz(freq_hz: np.ndarray, psd: np.ndarray) -> float:
+    """Frequency below which half of a PSD's power lies (Hz)."""
+    p = np.asarray(psd, np.float64)
+    c = np.cumsum(p)
+    if c[-1] <= 0:
+        return float("nan")
+    return float(np.interp(0.5 * c[-1], c, np.asarray(freq_hz, np.float64)))
 
 
 @dataclass(frozen=True)

@@ -41,7 +41,6 @@ class PlayOptions:
     loop: bool = False
     wait_subscribers: float = 0.0
     system_topics: bool = False
-    start_paused_s: float = 0.0
 
 
 @dataclass

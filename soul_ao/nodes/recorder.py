@@ -357,7 +357,14 @@ class Recorder:
 
 
 def build_arg_parser() -> argparse.ArgumentParser:
+    """The recorder's command line (``ros2 run soul_ao recorder ...``)."""
     p = argparse.ArgumentParser(prog="recorder", description="record every ROS topic into a rosbag2 MCAP bag")
+    add_recorder_arguments(p)
+    return p
+
+
+def add_recorder_arguments(p: argparse.ArgumentParser) -> None:
+    """Recorder options (each also a ROS parameter); defaults None so a parameter file stands."""
     p.add_argument("-o", "--output", help="bag directory to create (default bags/soul_<timestamp>)")
     p.add_argument("--include", help="record only topics matching this regular expression (re.search)")
     p.add_argument("--exclude", help="do not record topics matching this regular expression")
@@ -367,7 +374,17 @@ def build_arg_parser() -> argparse.ArgumentParser:
     p.add_argument("--stop-after", type=float, help="stop recording after this many seconds (0: never)")
     p.add_argument("--qos-depth", type=int, help=f"subscription history depth (default {DEFAULT_QOS_DEPTH})")
     p.add_argument("--chunk-size", type=int, help="MCAP chunk size [bytes] (a SIGKILL loses at most one chunk)")
-    return p
+
+
+def recorder_argv(args: argparse.Namespace) -> list[str]:
+    """Command-line arguments of the recorder from parsed :func:`add_recorder_arguments` options."""
+    argv: list[str] = []
+    for key in ("output", "include", "exclude", "max_bag_size", "max_bag_duration", "compression", "stop_after",
+                "qos_depth", "chunk_size"):
+        value = getattr(args, key, None)
+        if value is not None:
+            argv += [f"--{key.replace('_', '-')}", str(value)]
+    return argv
 
 
 _PARAMS: dict[str, Any] = {
@@ -437,8 +454,8 @@ def main(args: Sequence[str] | None = None) -> int:
             code = 2
         try:
             rows = recorder.close()
-        except SoulAOError as err:
-            print(f"recorder: error: {err}", file=sys.stderr, flush=True)
+        except Exception as err:  # after a write error the writer may fail in other ways: report it
+            print(f"recorder: error: cannot finish bag {recorder.output}: {err}", file=sys.stderr, flush=True)
             return 2
         print(f"recorder: bag {recorder.output} closed", flush=True)
         print(format_report(rows), flush=True)

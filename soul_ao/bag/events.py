@@ -1,0 +1,163 @@
+"""Parameter changes recorded in a bag: ``/parameter_events`` and the graph's ``loop_events`` topic.
+
+``/parameter_events`` (``rcl_interfaces/msg/ParameterEvent``) carries every declaration and change of
+every node's parameters, stamped in ROS time; ``<ns>/loop_events`` (``std_msgs/msg/String``, one
+JSON object per message, ``{"node", "event", "frame", "stamp_ns", ...}``) carries the loop frame at
+which a change took effect (``event == "parameters"``, ``changes = {name: value}``). Both are read
+into one timeline of :class:`ParameterChange`, sorted by time, from which :func:`controller_state`
+gives the controller's gain and forgetting factor in effect at a frame or at the end.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from soul_ao.errors import BagError
+
+PARAMETER_EVENTS = "/parameter_events"
+CONTROLLER_PARAMETERS = ("gain", "forgetting_factor", "gain_scale", "n_controlled", "loop_closed")
+
+# rcl_interfaces/msg/ParameterType
+_PARAMETER_VALUE_FIELDS = {
+    1: "bool_value", 2: "integer_value", 3: "double_value", 4: "string_value", 5: "byte_array_value",
+    6: "bool_array_value", 7: "integer_array_value", 8: "double_array_value", 9: "string_array_value",
+}
+
+
+@dataclass(frozen=True)
+class ParameterChange:
+    """One parameter declared or changed.
+
+    Attributes:
+        time_ns: log time of the message carrying it (ns since the epoch).
+        node: fully qualified node name.
+        name: parameter name.
+        value: the new value (python scalar or list).
+        frame: loop frame at which it took effect (loop_events), or None (parameter_events).
+        source: ``'parameter_events'`` (declared: ``'parameter_events:new'``) or ``'loop_events'``.
+    """
+
+    time_ns: int
+    node: str
+    name: str
+    value: Any
+    frame: int | None
+    source: str
+
+    def value_summary(self, max_items: int = 4) -> str:
+        """The value, arrays shortened to their first items, length and range."""
+        v = self.value
+        if isinstance(v, (list, tuple, np.ndarray)):
+            a = np.asarray(v)
+            if a.size > max_items and a.dtype.kind in "fiu":
+                return f"[{a.size} values, {a.min():.4g}..{a.max():.4g}]"
+            return "[" + ", ".join(str(x) for x in list(v)[:max_items]) + (", ..." if len(v) > max_items else "") + "]"
+        return repr(v)
+
+
+def _parameter_value(value: Any) -> Any:
+    field = _PARAMETER_VALUE_FIELDS.get(int(value.type))
+    if field is None:
+        return None
+    v = getattr(value, field)
+    if isinstance(v, np.ndarray):
+        return v.tolist()
+    return list(v) if isinstance(v, (list, tuple)) else v
+
+
+def read_parameter_timeline(path: str | os.PathLike[str]) -> list[ParameterChange]:
+    """All parameter declarations and changes in the bag, sorted by log time.
+
+    Topics read when present: ``/parameter_events`` and every topic ending in ``loop_events``.
+    A bag with neither gives an empty list.
+
+    Raises:
+        BagError: the bag is unreadable.
+    """
+    from soul_ao.bag.cdr import decode_message
+    from soul_ao.bag.reader import iter_raw, open_bag
+
+    info = open_bag(path)
+    topics = [t for t in info.topics if t == PARAMETER_EVENTS or t.endswith("/loop_events")]
+    out: list[ParameterChange] = []
+    if not topics:
+        return out
+    for topic, log_ns, raw in iter_raw(path, topics):
+        if topic == PARAMETER_EVENTS:
+            msg = decode_message(raw, info.topics[topic].type_name)
+            node = msg.node
+            for kind, params in (("new", msg.new_parameters), ("changed", msg.changed_parameters)):
+                for p in params:
+                    out.append(ParameterChange(int(log_ns), node, p.name, _parameter_value(p.value), None,
+                                               f"parameter_events:{kind}"))
+        else:
+            msg = decode_message(raw, info.topics[topic].type_name)
+            try:
+                event = json.loads(msg.data)
+            except (ValueError, AttributeError):
+                continue
+            if not isinstance(event, dict) or event.get("event") != "parameters":
+                continue
+            for name, value in (event.get("changes") or {}).items():
+                frame = event.get("frame")
+                out.append(ParameterChange(int(log_ns), str(event.get("node", "")), str(name), value,
+                                           int(frame) if frame is not None else None, "loop_events"))
+    out.sort(key=lambda c: c.time_ns)
+    return out
+
+
+@dataclass(frozen=True)
+class ControllerState:
+    """Controller parameters in effect: per-mode effective gain (gain x gain_scale), f, where from."""
+
+    gain: np.ndarray
+    forgetting_factor: np.ndarray
+    source: str
+    last_change_frame: int | None = None
+    last_change_time_ns: int | None = None
+
+
+def controller_state(
+    timeline: list[ParameterChange],
+    default_gain: np.ndarray | None,
+    default_forgetting: np.ndarray | None,
+    *,
+    node_suffix: str = "controller",
+) -> ControllerState:
+    """Gain and forgetting factor of the controller at the end of the timeline.
+
+    Starts from the defaults (the configuration) and applies, in time order, the controller node's
+    ``gain``, ``forgetting_factor`` and ``gain_scale`` values of ``timeline``.
+
+    Raises:
+        BagError: no value at all (neither recorded nor given as default).
+    """
+    gain = None if default_gain is None else np.asarray(default_gain, np.float64)
+    ff = None if default_forgetting is None else np.asarray(default_forgetting, np.float64)
+    scale = 1.0
+    sources = {"config"} if gain is not None else set()
+    last_frame = last_time = None
+    for c in timeline:
+        if not c.node.rstrip("/").endswith(node_suffix):
+            continue
+        if c.name == "gain" and isinstance(c.value, (list, tuple)):
+            gain = np.asarray(c.value, np.float64)
+        elif c.name == "forgetting_factor" and isinstance(c.value, (list, tuple)):
+            ff = np.asarray(c.value, np.float64)
+        elif c.name == "gain_scale" and isinstance(c.value, (int, float)):
+            scale = float(c.value)
+        else:
+            continue
+        sources.add(c.source.split(":")[0])
+        if c.frame is not None:
+            last_frame = c.frame
+        last_time = c.time_ns
+    if gain is None or ff is None:
+        raise BagError("no controller gain/forgetting factor recorded and none given (use --config/--profile)")
+    n = min(gain.size, ff.size)
+    return ControllerState(gain[:n] * scale, ff[:n], "+".join(sorted(sources)), last_frame, last_time)

@@ -1,0 +1,104 @@
+"""The player with real processes: identical bytes at a subscriber, recorded timing, rate factor."""
+
+from __future__ import annotations
+
+import pickle
+import sys
+import textwrap
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from soul_ao.bag.cdr import encode_frame
+from soul_ao.bag.writer import BagWriter
+from soul_ao.nodes.ros_env import unique_domain_id
+from test_recorder_support import processes, ros_env, start, wait_line
+
+N_MSG = 100
+STEP_NS = 10_000_000  # recorded at 100 Hz: 99 intervals = 0.99 s
+TOPIC = "/soul/modal_measurement"
+
+SUBSCRIBER = textwrap.dedent(
+    """
+    import pickle, sys, time, rclpy
+    from rclpy.node import Node
+    from rclpy.task import Future
+    from rclpy.experimental import EventsExecutor
+    from std_msgs.msg import Float32MultiArray
+    out, n, topic = sys.argv[1], int(sys.argv[2]), sys.argv[3]
+    rclpy.init()
+    node = Node('probe_subscriber')
+    got, done = [], Future()
+    def cb(data):
+        got.append((time.monotonic_ns(), bytes(data)))
+        if len(got) >= n and not done.done():
+            done.set_result(True)
+    node.create_subscription(Float32MultiArray, topic, cb, 1000, raw=True)
+    ex = EventsExecutor(); ex.add_node(node)
+    print('ready', flush=True)
+    ex.spin_until_future_complete(done, timeout_sec=90.0)
+    with open(out, 'wb') as f:
+        pickle.dump(got, f)
+    print('received', len(got), flush=True)
+    ex.shutdown(); node.destroy_node(); rclpy.try_shutdown()
+    """
+)
+
+
+@pytest.fixture(scope="module")
+def bag(tmp_path_factory) -> tuple[Path, list[bytes]]:
+    path = tmp_path_factory.mktemp("play") / "recorded"
+    rng = np.random.default_rng(3)
+    payloads = [encode_frame(k, rng.normal(0, 10, 500), ["modes"]) for k in range(N_MSG)]
+    with BagWriter(path) as w:
+        w.add_topic(TOPIC)
+        w.add_topic("/soul/other")
+        for k, data in enumerate(payloads):
+            w.write(TOPIC, data, 1_700_000_000_000_000_000 + k * STEP_NS)
+            w.write("/soul/other", data, 1_700_000_000_000_000_000 + k * STEP_NS)
+    return path, payloads
+
+
+def test_player_republishes_identical_bytes_with_timing_and_rate(bag, tmp_path: Path) -> None:
+    path, payloads = bag
+    env = ros_env(unique_domain_id(21))
+    out = tmp_path / "received.pkl"
+    with processes() as procs:
+        sub = start([sys.executable, "-c", SUBSCRIBER, str(out), str(2 * N_MSG), TOPIC], env)
+        procs.append(sub)
+        wait_line(sub, "ready", 30)
+        # rate 1 through `ros2 run soul_ao player` (the node's main), rate 2 through `soul-ao play`
+        for cmd in ([sys.executable, "-m", "soul_ao.nodes.player", str(path), "--include", "modal_measurement",
+                     "--wait-subscribers", "20"],
+                    [sys.executable, "-m", "soul_ao.cli", "play", str(path), "--rate", "2", "--exclude", "other",
+                     "--wait-subscribers", "20"]):
+            player = start(cmd, env)
+            procs.append(player)
+            p_out, p_err = player.communicate(timeout=60)
+            assert player.returncode == 0, p_err
+            assert f"{TOPIC}: {N_MSG}" in p_out and "/soul/other" not in p_out
+        s_out, s_err = sub.communicate(timeout=30)
+        assert f"received {2 * N_MSG}" in s_out, s_err
+    got = pickle.loads(out.read_bytes())
+    first, second = got[:N_MSG], got[N_MSG:]
+    assert [b for _, b in first] == payloads and [b for _, b in second] == payloads  # identical bytes, in order
+    d1 = (first[-1][0] - first[0][0]) / 1e9
+    d2 = (second[-1][0] - second[0][0]) / 1e9
+    # recorded span 0.99 s; on two loaded cores allow 10 % (+ 30 ms) for scheduling
+    assert d1 == pytest.approx(0.99, rel=0.10, abs=0.03)
+    assert d2 == pytest.approx(0.495, rel=0.10, abs=0.03)
+    assert d1 / d2 == pytest.approx(2.0, rel=0.15)
+    # recorded timing, message by message: 10 ms steps at rate 1, median within 1 ms
+    steps = np.diff([t for t, _ in first]) / 1e6
+    assert np.median(steps) == pytest.approx(10.0, abs=1.0)
+
+
+def test_player_bad_bag_exit_2(tmp_path: Path) -> None:
+    env = ros_env(unique_domain_id(22))
+    with processes() as procs:
+        p = start([sys.executable, "-m", "soul_ao.nodes.player", str(tmp_path / "missing")], env)
+        procs.append(p)
+        _, err = p.communicate(timeout=30)
+    assert p.returncode == 2
+    assert f"bag {tmp_path / 'missing'} does not exist" in err

@@ -1,0 +1,99 @@
+"""End to end: a bag recorded from the live node graph (lockstep, small system) reads back and analyses."""
+
+from __future__ import annotations
+
+import signal
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from soul_ao.nodes.ros_env import unique_domain_id
+from test_recorder_support import processes, recorder_cmd, ros_env, start, wait_line
+
+graph = pytest.importorskip("soul_ao.nodes.graph")
+
+N_FRAMES = 300
+OVERRIDES = ["wfs.n_subapertures=10", "modes.n_modes=60", "controller.n_controlled=50", "wfs.model=fast"]
+LOOP_TOPICS = ("turbulence_opd", "turbulence_modes", "slopes", "residual_modes", "strehl", "modal_measurement",
+               "modal_command", "actuator_commands", "actuator_positions", "actuator_forces", "mirror_opd")
+
+
+@pytest.fixture(scope="module")
+def graph_bag(tmp_path_factory) -> tuple[Path, str]:
+    from soul_ao.config import load_config
+    from soul_ao.system import SoulSystem
+
+    cache = tmp_path_factory.mktemp("calibration")
+    mp = pytest.MonkeyPatch()
+    mp.setenv("SOUL_AO_CACHE", str(cache))
+    try:
+        SoulSystem.build(load_config(None, OVERRIDES))  # nodes then load the calibration from the cache
+    finally:
+        mp.undo()
+    bag = tmp_path_factory.mktemp("graph") / "soul_graph"
+    domain = unique_domain_id(31)
+    env = ros_env(domain)
+    env["SOUL_AO_CACHE"] = str(cache)
+    with processes() as procs:
+        rec = start(recorder_cmd("-o", str(bag)), env)
+        procs.append(rec)
+        wait_line(rec, "recording to", 30)
+        loop = graph.LoopGraph(overrides=OVERRIDES, pacing="lockstep", domain_id=domain, max_frames=N_FRAMES,
+                               env={"SOUL_AO_CACHE": str(cache)})
+        with loop:
+            finished = loop.wait(120)
+            logs = {n: loop.log(n)[-1500:] for n in graph.LOOP_NODES}
+        assert finished, logs
+        rec.send_signal(signal.SIGINT)
+        out, err = rec.communicate(timeout=30)
+        assert rec.returncode == 0, err
+    return bag, out
+
+
+def test_graph_bag_published_equals_recorded(graph_bag) -> None:
+    bag, out = graph_bag
+    rows = {r["topic"]: r for r in yaml.safe_load(yaml.safe_load((bag / "metadata.yaml").read_text())
+                                                  ["rosbag2_bagfile_information"]["custom_data"]
+                                                  ["soul_ao.recorder.report"])}
+    for name in LOOP_TOPICS:
+        r = rows[f"/soul/{name}"]
+        assert r["recorded"] == r["published"] and r["missing"] == 0 and r["repeated"] == 0, r
+        assert r["published"] >= N_FRAMES - 1, r  # every frame of the run (positions start at frame d)
+    assert "/soul/loop_events" in rows and "/parameter_events" in rows and "/rosout" in rows
+
+
+def test_graph_bag_same_with_rosbags_and_mcap(graph_bag) -> None:
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+
+    from soul_ao.bag.reader import open_bag, read_arrays
+
+    bag, _ = graph_bag
+    info = open_bag(bag)
+    for name in ("modal_command", "actuator_forces", "strehl"):
+        s = read_arrays(bag, f"/soul/{name}")
+        assert s.missing_frames.size == 0 and len(s) == info.topics[f"/soul/{name}"].message_count
+        decoded = {}
+        for f in sorted(bag.glob("*.mcap")):
+            with open(f, "rb") as fh:
+                for _, _, _, msg in make_reader(fh, decoder_factories=[DecoderFactory()]).iter_decoded_messages(
+                        topics=[f"/soul/{name}"]):
+                    decoded[int(msg.layout.dim[0].label.split("=")[1])] = np.asarray(msg.data, np.float32)
+        assert sorted(decoded) == s.frames.tolist()
+        for i, k in enumerate(s.frames):
+            assert np.array_equal(decoded[int(k)], s.data[i].ravel())
+
+
+def test_analyze_graph_bag(graph_bag, capsys) -> None:
+    from soul_ao.cli import main as cli
+
+    bag, _ = graph_bag
+    assert cli(["analyze", str(bag), *sum((["--set", o] for o in OVERRIDES), []), "--nperseg", "64"]) == 0
+    out = capsys.readouterr().out
+    assert "long-exposure SR" in out and "ASM forces: power" in out
+    # the loop closes: residual variance below the POL turbulence in the first mode group
+    row = next(line for line in out.splitlines() if line.strip().startswith("1-30 "))
+    res_var, pol_var = float(row.split()[1]), float(row.split()[3])
+    assert res_var < pol_var
