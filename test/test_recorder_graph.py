@@ -43,9 +43,9 @@ def graph_bag(tmp_path_factory) -> tuple[Path, str]:
         loop = graph.LoopGraph(overrides=OVERRIDES, pacing="lockstep", domain_id=domain, max_frames=N_FRAMES,
                                env={"SOUL_AO_CACHE": str(cache)})
         with loop:
-            finished = loop.wait(120)
-            logs = {n: loop.log(n)[-1500:] for n in graph.LOOP_NODES}
-        assert finished, logs
+            finished = loop.wait(60)
+            logs = {n: [ln for ln in loop.log(n).splitlines() if "RTPS" not in ln][-3:] for n in graph.LOOP_NODES}
+        assert finished, f"the graph did not run {N_FRAMES} lockstep frames in 60 s; node logs: {logs}"
         rec.send_signal(signal.SIGINT)
         out, err = rec.communicate(timeout=30)
         assert rec.returncode == 0, err

@@ -2,7 +2,7 @@
 
 ``writer`` writes bags as ``ros2 bag record -s mcap`` does, ``repair`` rebuilds a bag whose writer was
 killed, ``reader`` reads bags with rosbags, ``analysis`` computes AO figures from arrays, ``plots``
-draws them; ``cdr`` and ``schemas`` hold the message codec and the ros2msg schemas and type hashes.
+draws them, ``events`` reads the recorded parameter changes; ``cdr`` and ``schemas`` hold the message codec and the ros2msg schemas and type hashes.
 """
 
 from __future__ import annotations
