@@ -2,8 +2,10 @@
 
 soul_ao's frame convention: ``layout.dim[0]`` has size 1, stride = total element count and label
 ``frame=<k>``; the following dims give the array shape with their labels (``modes``, ``actuators``,
-...); ``data_offset`` is 0. Packing directly is byte-identical to rclpy's serialization and far faster
-than generic serializers. Other message types are decoded with rosbags' typestore (:func:`decode_message`).
+...); ``data_offset`` is 0. Frame-convention messages go through the one codec of that convention,
+:mod:`soul_ao.nodes.messages` (equal to rclpy's bytes outside the alignment padding, far faster than
+generic serializers); :func:`encode_float32_multiarray` packs any layout. Other message types are
+decoded with rosbags' typestore (:func:`decode_message`).
 """
 
 from __future__ import annotations
@@ -13,7 +15,8 @@ from typing import Any, NamedTuple, Sequence
 
 import numpy as np
 
-from soul_ao.errors import BagError, NonFiniteError
+from soul_ao.errors import BagError, ShapeError
+from soul_ao.nodes.messages import decode_cdr, encode_cdr
 
 CDR_LE_HEADER = b"\x00\x01\x00\x00"
 _U32 = struct.Struct("<I")
@@ -64,6 +67,9 @@ def encode_float32_multiarray(
 def encode_frame(frame: int, array: np.ndarray, labels: Sequence[str] | None = None) -> bytes:
     """Serialize ``array`` for frame ``frame`` with soul_ao's layout convention.
 
+    The codec is :func:`soul_ao.nodes.messages.encode_cdr` (one implementation of the convention);
+    this adds default labels and reports layout errors as :class:`BagError`.
+
     Raises:
         BagError: ``frame`` is negative or the label count does not match ``array.ndim``.
         NonFiniteError: ``array`` holds NaN or infinity.
@@ -71,21 +77,12 @@ def encode_frame(frame: int, array: np.ndarray, labels: Sequence[str] | None = N
     arr = np.asarray(array, dtype=np.float32)
     if arr.ndim == 0:
         arr = arr.reshape(1)
-    if frame < 0:
-        raise BagError(f"frame index must be >= 0, got {frame}")
     if labels is None:
         labels = ("values",) if arr.ndim == 1 else tuple(f"dim{i}" for i in range(arr.ndim))
-    if len(labels) != arr.ndim:
-        raise BagError(f"frame {frame}: {len(labels)} labels {list(labels)} for an array of shape {arr.shape}")
-    if not np.isfinite(arr).all():
-        raise NonFiniteError(f"frame {frame}: array holds non-finite values")
-    n = arr.size
-    dims: list[tuple[str, int, int]] = [(f"frame={frame}", 1, n)]
-    stride = n
-    for label, size in zip(labels, arr.shape):
-        dims.append((label, size, stride))
-        stride //= max(size, 1)
-    return encode_float32_multiarray(arr, dims)
+    try:
+        return encode_cdr(frame, arr, labels)
+    except ShapeError as err:
+        raise BagError(f"frame {frame}: {err}") from err
 
 
 def decode_float32_multiarray(buf: bytes | memoryview) -> tuple[list[Dimension], int, np.ndarray]:
@@ -125,20 +122,13 @@ def decode_frame(buf: bytes | memoryview) -> Frame:
     """Decode a frame-convention Float32MultiArray into (frame, shaped float32 array, labels).
 
     Raises:
-        BagError: the layout does not follow the convention (dim[0] label ``frame=<k>``).
+        BagError: the bytes are truncated or the layout breaks the convention (dim[0] ``frame=<k>``).
     """
-    dims, offset, data = decode_float32_multiarray(buf)
-    if not dims or not dims[0].label.startswith("frame="):
-        raise BagError(f"layout does not carry a frame index (dims {[d.label for d in dims]})")
     try:
-        frame = int(dims[0].label[6:])
-    except ValueError as err:
-        raise BagError(f"bad frame label {dims[0].label!r}") from err
-    shape = tuple(d.size for d in dims[1:]) or (data.size - offset,)
-    n = int(np.prod(shape))
-    if offset + n > data.size:
-        raise BagError(f"frame {frame}: layout shape {shape} needs {n} floats, message has {data.size - offset}")
-    return Frame(frame, data[offset : offset + n].reshape(shape), tuple(d.label for d in dims[1:]))
+        frame, array, labels = decode_cdr(buf)
+    except ShapeError as err:
+        raise BagError(str(err)) from err
+    return Frame(frame, array, labels)
 
 
 def decode_message(buf: bytes, type_name: str) -> Any:

@@ -5,8 +5,8 @@ Every node is a thin adapter over one stage of :mod:`soul_ao.stages`. This modul
 - the common parameters: ``config_file`` (YAML over the built-in default, ``''`` = default),
   ``overrides`` (``key=value`` strings), ``pacing`` (``lockstep`` | ``realtime``) and ``max_frames``
   (0 = run forever), all read-only once the node runs;
-- :data:`LOOP_QOS`: reliable, keep-last 16, transient-local. Transient-local makes a publisher hand
-  its last 16 messages to a subscriber that matches late: frame 0 is never lost at start-up, and a
+- :data:`LOOP_QOS`: reliable, keep-last 100, transient-local. Transient-local makes a publisher hand
+  its last 100 messages to a subscriber that matches late: frame 0 is never lost at start-up, and a
   restarted node receives the recent frames it needs to rejoin (see :mod:`soul_ao.nodes.graph`);
 - :meth:`LoopNode.subscribe_array`: parses a soul_ao Float32MultiArray, refuses a wrong shape or a
   NaN with one log line naming topic and frame (the receiver keeps its previous state), and hands
@@ -47,8 +47,11 @@ from rclpy.task import Future
 from std_msgs.msg import Float32MultiArray, String
 
 PACING_MODES = ("lockstep", "realtime")
+#: Messages each publisher keeps (and hands to a late-joining subscriber): the slack a slow subscriber
+#: (recorder, monitor) has before a reliable keep-last publisher overwrites what it has not taken yet.
+LOOP_HISTORY_DEPTH = 100
 #: QoS of every loop topic (see the module docstring for why transient-local).
-LOOP_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=16, reliability=ReliabilityPolicy.RELIABLE,
+LOOP_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=LOOP_HISTORY_DEPTH, reliability=ReliabilityPolicy.RELIABLE,
                       durability=DurabilityPolicy.TRANSIENT_LOCAL)
 #: QoS of loop_events (keep more: events are rare and a late monitor wants them all).
 EVENTS_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100, reliability=ReliabilityPolicy.RELIABLE,
@@ -339,7 +342,8 @@ def run_node(node_class: type[LoopNode], args: Sequence[str] | None = None) -> i
         executor = EventsExecutor()
         executor.add_node(node)
         node.start_timers()
-        executor.spin_until_future_complete(node.finished)
+        while not node.finished.done():      # (without a timeout, Kilted's EventsExecutor busy-waits)
+            executor.spin_until_future_complete(node.finished, timeout_sec=1.0)
         if node.finished.done():
             node.wait_all_acked()
     except (KeyboardInterrupt, ExternalShutdownException):

@@ -10,12 +10,12 @@ nothing is left running. Output goes to one log file per node.
 
 Faults: in ``lockstep`` a dead node stalls the loop (every stage waits for its inputs) and
 :meth:`LoopGraph.poll` names it; :meth:`LoopGraph.restart` starts it again and it rejoins without
-restarting the others, thanks to the topics' transient-local history of 16 frames: a restarted
+restarting the others, thanks to the topics' transient-local history of 100 frames: a restarted
 node receives the recent frames, starts at the oldest complete one, and the others ignore what they
 have already processed. The restarted node's own state is new (a controller restarts with m = 0, a
 WFS with a fresh noise sequence, live parameter changes are lost), so the data after a restart
 differs from an uninterrupted run; the turbulence source continues its atmosphere exactly (same seed,
-stepped forward). A node dead for more than 16 frames of another node's output cannot rejoin.
+stepped forward). A node dead for more than 100 frames of another node's output cannot rejoin.
 """
 
 from __future__ import annotations
@@ -243,3 +243,118 @@ def _signal_group(process: subprocess.Popen, sig: int) -> None:
         os.killpg(process.pid, sig)
     except (ProcessLookupError, PermissionError):
         pass
+
+
+class LoopMonitor:
+    """Watch the graph's topics from this process: values, publish timestamps, events, diagnostics.
+
+    Runs its own rclpy context and executor in a background thread (the single-threaded executor,
+    which, unlike Kilted's EventsExecutor, delivers each message's rmw info: publish and receive
+    timestamps). Used by ``soul-ao up`` (loop state), the tests (recorded topics) and the benchmark
+    (per-hop latency from the publish timestamps of one frame on successive topics).
+
+    Args:
+        topics: array topics to subscribe to (relative to ``namespace``).
+        namespace: the graph's namespace.
+        domain_id: ROS_DOMAIN_ID (None = this process's).
+        keep_values: store every message's array (tests); else only timestamps and the last value.
+    """
+
+    def __init__(self, topics: Sequence[str], *, namespace: str = "/soul", domain_id: int | None = None,
+                 keep_values: bool = True) -> None:
+        import threading
+
+        import rclpy
+        from rclpy.context import Context
+        from rclpy.executors import SingleThreadedExecutor
+        from std_msgs.msg import Float32MultiArray, String
+
+        from soul_ao.nodes.base import DIAGNOSTICS_TOPIC, EVENTS_QOS, EVENTS_TOPIC, LOOP_QOS
+        from soul_ao.nodes.messages import parse_array_message
+
+        self.namespace = namespace.rstrip("/")
+        self.values: dict[str, dict[int, Any]] = {t: {} for t in topics}
+        self.stamps: dict[str, dict[int, tuple[int, int]]] = {t: {} for t in topics}
+        self.last: dict[str, tuple[int, Any]] = {}
+        self.events: list[dict[str, Any]] = []
+        self.diagnostics: dict[str, dict[str, Any]] = {}
+        self._lock = threading.Lock()
+        from rclpy.signals import SignalHandlerOptions
+        self.context = Context()
+        rclpy.init(context=self.context, domain_id=domain_id, args=[],
+                   signal_handler_options=SignalHandlerOptions.NO)
+        self.node = rclpy.create_node("soul_ao_monitor", context=self.context, start_parameter_services=False)
+        import json
+
+        def array_callback(topic: str) -> Any:
+            def callback(msg: Any, info: Any) -> None:
+                try:
+                    frame, values = parse_array_message(msg, topic=topic)
+                except SoulAOError:
+                    return
+                with self._lock:
+                    self.stamps[topic][frame] = (int(info["source_timestamp"]), int(info["received_timestamp"]))
+                    copy = values.copy()
+                    if keep_values:
+                        self.values[topic][frame] = copy
+                    self.last[topic] = (frame, copy)
+            return callback
+
+        for topic in topics:
+            self.node.create_subscription(Float32MultiArray, f"{self.namespace}/{topic}", array_callback(topic), LOOP_QOS)
+
+        def on_event(msg: Any) -> None:
+            with self._lock:
+                self.events.append(json.loads(msg.data))
+
+        def on_diag(msg: Any) -> None:
+            data = json.loads(msg.data)
+            with self._lock:
+                self.diagnostics[data["node"]] = data
+
+        self.node.create_subscription(String, f"{self.namespace}/{EVENTS_TOPIC}", on_event, EVENTS_QOS)
+        self.node.create_subscription(String, f"{self.namespace}/{DIAGNOSTICS_TOPIC}", on_diag, 10)
+        self.executor = SingleThreadedExecutor(context=self.context)
+        self.executor.add_node(self.node)
+        self._thread = threading.Thread(target=self._spin, daemon=True)
+        self._thread.start()
+
+    def _spin(self) -> None:
+        try:
+            while self.context.ok():
+                self.executor.spin_once(timeout_sec=0.05)
+        except Exception:  # noqa: BLE001 - shutdown races end the thread
+            pass
+
+    def count(self, topic: str) -> int:
+        with self._lock:
+            return len(self.stamps[topic])
+
+    def wait_for(self, topic: str, n_frames: int, timeout_s: float) -> bool:
+        """Wait until ``n_frames`` frames of ``topic`` were seen."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if self.count(topic) >= n_frames:
+                return True
+            time.sleep(0.02)
+        return self.count(topic) >= n_frames
+
+    def array(self, topic: str, frames: Sequence[int]) -> Any:
+        import numpy as np
+        with self._lock:
+            return np.stack([self.values[topic][k] for k in frames])
+
+    def close(self) -> None:
+        import rclpy
+        try:
+            self.context.try_shutdown()
+        finally:
+            self._thread.join(timeout=2)
+            self.executor.shutdown()
+            self.node.destroy_node()
+
+    def __enter__(self) -> "LoopMonitor":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

@@ -1,0 +1,134 @@
+"""Benchmark of the ROS 2 node graph: real-time rate held, per-hop latency, CPU per node; lock-step speed.
+
+Usage: python bench/bench_graph.py [--duration 60] [--rates 500,750,1000,1250] [--lockstep-frames 300]
+       [--models fast,shack_hartmann,pyramid] [--set key=value ...]
+
+Real time: for each rate (ascending) the graph runs ``--duration`` s in ``realtime`` pacing (SOUL
+scale by default: 40x40, 500 controlled modes, 672 actuators, fast WFS model); reported: frames,
+missed deadlines (turbulence ticks more than a period late + WFS frames measured against a stale
+mirror because the command came after its d-frame deadline + frames lost), per-hop latency
+(median / p99, ms, from the publish timestamps of one frame on successive topics:
+turbulence_modes(k) -> slopes(k) -> actuator_commands(k) -> actuator_positions(k+d)) and CPU per node
+(% of one core, from /proc/<pid>/stat). The highest rate with no missed deadline is quoted.
+Lock-step: frames/s of a ``--lockstep-frames`` run per WFS model (and its real-time factor).
+The monitor that measures the latencies runs in this process and takes CPU from the same 2 cores.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+
+import numpy as np
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+from soul_ao.config import load_config  # noqa: E402
+from soul_ao.nodes.graph import LoopGraph, LoopMonitor  # noqa: E402
+from soul_ao.nodes.ros_env import unique_domain_id  # noqa: E402
+from soul_ao.system import SoulSystem  # noqa: E402
+
+HOPS = (("turbulence_modes", "slopes", 0), ("slopes", "actuator_commands", 0),
+        ("actuator_commands", "actuator_positions", None))
+CLOCK_TICKS = os.sysconf("SC_CLK_TCK")
+
+
+def cpu_seconds(pid: int) -> float:
+    with open(f"/proc/{pid}/stat") as handle:
+        fields = handle.read().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / CLOCK_TICKS     # utime + stime
+
+
+def hop_latencies(monitor: LoopMonitor, delay: int) -> dict[str, list[float]]:
+    out = {}
+    for a, b, shift in HOPS:
+        shift = delay if shift is None else shift
+        sa, sb = monitor.stamps[a], monitor.stamps[b]
+        values = [(sb[k + shift][0] - sa[k][0]) * 1e-6 for k in list(sa) if k + shift in sb]
+        out[f"{a}->{b}"] = [float(np.median(values)), float(np.percentile(values, 99))] if values else [np.nan] * 2
+    return out
+
+
+def wait_started(graph: LoopGraph, monitor: LoopMonitor, timeout_s: float = 120) -> None:
+    if not monitor.wait_for("slopes", 5, timeout_s):
+        raise SystemExit("the loop did not start:\n" + "\n".join(graph.log(n.name)[-500:] for n in graph.nodes))
+
+
+def realtime(overrides: list[str], rate: float, duration_s: float) -> dict:
+    domain = unique_domain_id(int(rate))
+    ov = [*overrides, f"loop.frame_rate_hz={rate}"]
+    config = load_config(None, ov)
+    SoulSystem.build(config)
+    topics = [h[0] for h in HOPS] + ["actuator_positions"]
+    with LoopMonitor(topics, domain_id=domain, keep_values=False) as monitor, \
+            LoopGraph(overrides=ov, pacing="realtime", domain_id=domain,
+                      node_parameters={"asm": {"mirror_opd_every": 1}}) as graph:
+        wait_started(graph, monitor)
+        time.sleep(1.0)                                       # let start-up transients pass
+        diag0 = {k: dict(v) for k, v in monitor.diagnostics.items()}
+        cpu0 = {n.name: cpu_seconds(n.pid) for n in graph.nodes}
+        first = max(monitor.stamps["turbulence_modes"])
+        t0 = time.monotonic()
+        time.sleep(duration_s)
+        elapsed = time.monotonic() - t0
+        cpu = {n.name: 100 * (cpu_seconds(n.pid) - cpu0[n.name]) / elapsed for n in graph.nodes}
+        last = max(monitor.stamps["turbulence_modes"])
+        time.sleep(1.5)                                       # one more diagnostics period
+        diag = monitor.diagnostics
+        dead = graph.poll()
+    delta = {}
+    for key in ("missed", "late"):
+        delta[key] = sum(d.get(key, 0) - diag0.get(n, {}).get(key, 0) for n, d in diag.items())
+    frames = last - first
+    seen = sum(1 for k in monitor.stamps["slopes"] if first <= k <= last)
+    return {"rate": rate, "frames": frames, "achieved_hz": frames / elapsed, "missed": delta["missed"],
+            "late": delta["late"], "lost": max(frames + 1 - seen, 0), "latency": hop_latencies(monitor, config.loop.delay_frames),
+            "cpu": cpu, "dead": dead}
+
+
+def lockstep(overrides: list[str], model: str, n_frames: int) -> dict:
+    ov = [*overrides, f"wfs.model={model}"]
+    config = load_config(None, ov)
+    SoulSystem.build(config)
+    domain = unique_domain_id(hash(model) % 50)
+    with LoopMonitor(["slopes"], domain_id=domain, keep_values=False) as monitor, \
+            LoopGraph(overrides=ov, domain_id=domain, max_frames=n_frames) as graph:
+        wait_started(graph, monitor, 300)
+        k0, t0 = max(monitor.stamps["slopes"]), time.monotonic()
+        graph.wait(3600)
+        k1 = max(monitor.stamps["slopes"])
+        t1 = max(s[1] for s in monitor.stamps["slopes"].values()) * 1e-9
+        t_first = monitor.stamps["slopes"][k0][1] * 1e-9
+    fps = (k1 - k0) / max(t1 - t_first, 1e-9)
+    return {"model": model, "frames": k1 - k0, "fps": fps, "realtime_factor": fps / config.loop.frame_rate_hz}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--duration", type=float, default=60.0, help="seconds per real-time rate (default 60)")
+    parser.add_argument("--rates", default="500,750,1000,1250", help="real-time rates to try, Hz")
+    parser.add_argument("--lockstep-frames", type=int, default=300)
+    parser.add_argument("--models", default="fast,shack_hartmann,pyramid")
+    parser.add_argument("--set", dest="overrides", action="append", default=[])
+    args = parser.parse_args()
+    best = None
+    print(f"real time, {args.duration:g} s per rate, overrides {args.overrides or 'none (SOUL scale)'}")
+    for rate in [float(r) for r in args.rates.split(",") if r]:
+        r = realtime(args.overrides, rate, args.duration)
+        lat = "  ".join(f"{hop}: {m:.2f}/{p:.2f}" for hop, (m, p) in r["latency"].items())
+        cpu = " ".join(f"{n}={c:.0f}%" for n, c in r["cpu"].items())
+        print(f"{rate:6.0f} Hz: {r['frames']} frames ({r['achieved_hz']:.0f} Hz), missed {r['missed']}, "
+              f"late {r['late']}, lost {r['lost']}; latency ms median/p99 {lat}; CPU {cpu}"
+              + (f"; DIED {r['dead']}" if r["dead"] else ""), flush=True)
+        if r["missed"] == 0 and r["late"] == 0 and r["lost"] == 0 and not r["dead"]:
+            best = rate
+    print(f"highest real-time rate held without a missed deadline: {best if best else 'none'} Hz")
+    for model in [m for m in args.models.split(",") if m]:
+        r = lockstep(args.overrides, model, args.lockstep_frames)
+        print(f"lock-step {model:15s}: {r['fps']:7.1f} frames/s ({r['frames']} frames, x{r['realtime_factor']:.3f} "
+              f"of real time at the configured rate)", flush=True)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,225 @@
+"""The ROS 2 node graph with real processes: it closes the loop, reproduces the in-process loop bit
+for bit in lock-step, takes live parameter changes at a logged frame, refuses bad ones, rejoins after
+a node restart, and its executables start the way ``ros2 run`` finds them.
+
+A small configuration (20x20 sub-apertures, 150 KL modes, 120 controlled, 672 actuators, fast WFS
+model) keeps the processes quick; every process gets OPENBLAS_NUM_THREADS=1 (as the reference does)
+and this run's own ROS_DOMAIN_ID, and is killed by process group at the end.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+pytest.importorskip("rclpy")
+
+from soul_ao.config import load_config  # noqa: E402
+from soul_ao.loop import LockstepLoop  # noqa: E402
+from soul_ao.nodes.graph import LoopGraph, LoopMonitor  # noqa: E402
+from soul_ao.nodes.param_client import ParamClient  # noqa: E402
+from soul_ao.nodes.ros_env import find_executable, ros_environment, unique_domain_id  # noqa: E402
+from soul_ao.system import SoulSystem  # noqa: E402
+
+SMALL = ("wfs.n_subapertures=20", "wfs.pupil_separation_subap=24", "wfs.detector_pixels=60",
+         "modes.n_modes=150", "controller.n_controlled=120")
+N_FRAMES = 80
+TOPICS = ("turbulence_modes", "slopes", "modal_command", "actuator_commands", "actuator_positions",
+          "residual_modes", "strehl")
+
+
+@pytest.fixture(scope="module")
+def cache_env(tmp_path_factory):
+    """A calibration cache for this module, built once here so that the nodes start fast."""
+    directory = tmp_path_factory.mktemp("node-calibration")
+    old = os.environ.get("SOUL_AO_CACHE")
+    os.environ["SOUL_AO_CACHE"] = str(directory)
+    os.environ["OPENBLAS_NUM_THREADS"] = "1"     # numpy was imported already: affects children only
+    SoulSystem.build(load_config(None, SMALL))
+    yield {"SOUL_AO_CACHE": str(directory)}
+    if old is None:
+        os.environ.pop("SOUL_AO_CACHE", None)
+    else:
+        os.environ["SOUL_AO_CACHE"] = old
+
+
+_offsets = iter(range(0, 1000, 7))
+
+
+def domain() -> int:
+    return unique_domain_id(next(_offsets))
+
+
+def run_graph(cache_env, n_frames: int = N_FRAMES, **kw):
+    """Run a lock-step graph for ``n_frames`` frames; return the monitor's arrays per topic."""
+    d = domain()
+    with LoopMonitor(TOPICS, domain_id=d) as monitor:
+        with LoopGraph(overrides=SMALL, domain_id=d, max_frames=n_frames, env=cache_env, **kw) as graph:
+            finished = graph.wait(90)
+            codes = graph.poll()
+            logs = {n.name: graph.log(n.name) for n in graph.nodes}
+        assert finished and all(rc == 0 for _, rc in codes), (codes, logs)
+        assert monitor.wait_for("strehl", n_frames, 10)
+        time.sleep(0.2)
+        out = {t: monitor.array(t, sorted(monitor.values[t])) for t in TOPICS}
+        out["_frames"] = {t: sorted(monitor.values[t]) for t in TOPICS}
+        out["_events"] = list(monitor.events)
+    return out
+
+
+@pytest.fixture(scope="module")
+def reference(cache_env):
+    system = SoulSystem.build(load_config(None, SMALL))
+    loop = LockstepLoop(system)
+    results = [loop.step() for _ in range(N_FRAMES)]
+    return {
+        "turbulence_modes": np.stack([r.turbulence.modes_nm for r in results]),
+        "slopes": np.stack([r.wfs.slopes for r in results]),
+        "modal_command": np.stack([r.controller.modal_command_nm for r in results]),
+        "actuator_commands": np.stack([r.controller.commands_nm for r in results]),
+        "actuator_positions": np.stack([m.positions_nm for m in loop.asm.initial()]
+                                       + [r.applied.positions_nm for r in results]),
+        "residual_modes": np.stack([r.wfs.residual_modes_nm for r in results]),
+        "strehl": np.stack([[np.float32(r.wfs.strehl), np.float32(r.wfs.residual_rms_nm)] for r in results]),
+    }
+
+
+@pytest.fixture(scope="module")
+def graph_run(cache_env):
+    return run_graph(cache_env)
+
+
+def test_lockstep_graph_is_bit_identical_to_the_in_process_loop(graph_run, reference):
+    for topic in TOPICS:
+        frames = graph_run["_frames"][topic]
+        expected = N_FRAMES + (2 if topic == "actuator_positions" else 0)
+        assert frames == list(range(expected)), f"{topic}: frames {frames[:5]}..{frames[-3:]}"
+        np.testing.assert_array_equal(graph_run[topic], reference[topic], err_msg=topic)
+    # The loop closes: the residual falls well below the turbulence (open loop) after the transient.
+    turbulence = np.sqrt((graph_run["turbulence_modes"][40:].astype(float) ** 2).sum(axis=1).mean())
+    residual = np.sqrt((graph_run["residual_modes"][40:].astype(float) ** 2).sum(axis=1).mean())
+    assert residual < 0.3 * turbulence, (residual, turbulence)
+    # Loop delay of exactly d = 2 frames: positions of frame k+2 are the (limited) command of frame k.
+    assert graph_run["strehl"][40:, 0].mean() > 0.5
+
+
+def test_two_lockstep_runs_with_one_seed_are_identical(graph_run, cache_env):
+    again = run_graph(cache_env, n_frames=40)
+    for topic in TOPICS:
+        n = len(again[topic])
+        np.testing.assert_array_equal(again[topic], graph_run[topic][:n], err_msg=topic)
+
+
+def test_live_parameters_take_effect_at_a_logged_frame_and_bad_ones_are_refused(cache_env):
+    d = domain()
+    with LoopMonitor(("residual_modes", "turbulence_modes", "actuator_positions"), domain_id=d) as monitor, \
+            LoopGraph(overrides=SMALL, domain_id=d, env=cache_env) as graph:
+        assert monitor.wait_for("residual_modes", 60, 60), graph.log("wfs_camera")
+        with ParamClient("controller", domain_id=d) as client:
+            before = client.get(["gain", "gain_scale", "forgetting_factor"])
+            n = len(before["gain"])
+            refused = {
+                "gain": [0.4] * (n - 1),                                   # wrong length
+                "forgetting_factor": [1.5] * n,                             # f outside (0, 1]
+                "gain_scale": float("nan"),
+            }
+            for name, value in refused.items():
+                [(_, ok, reason)] = client.set({name: value})
+                assert not ok and reason, (name, reason)
+            [(_, ok, reason)] = client.set({"gain": [1.2] * n})           # beyond the 2-frame limit (1.0)
+            assert not ok and "stability limit" in reason, reason
+            # As a whole: a valid gain_scale with an unstable gain is refused together, nothing applied.
+            results = client.set({"gain_scale": 0.9, "gain": [1.2] * n})   # 1.08 > 1
+            assert [ok for _, ok, _ in results] == [False, False], results
+            assert client.get(["gain", "gain_scale", "forgetting_factor"]) == before     # nothing changed
+            assert not [e for e in monitor.events if e["event"] == "parameters"]
+            # Open the loop live: from the frame it takes effect m = 0, so from d frames later the
+            # mirror is flat and the residual equals the turbulence exactly.
+            [(_, ok, reason)] = client.set({"loop_closed": False})
+            assert ok, reason
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline and not [e for e in monitor.events if e["event"] == "parameters"]:
+            time.sleep(0.05)
+        [event] = [e for e in monitor.events if e["event"] == "parameters"]
+        assert event["changes"] == {"loop_closed": False} and event["node"] == "/soul/controller"
+        k = event["frame"]
+        assert monitor.wait_for("residual_modes", k + 30, 30)
+        frames_after = list(range(k + 2, k + 30))
+        np.testing.assert_array_equal(monitor.array("residual_modes", frames_after),
+                                      monitor.array("turbulence_modes", frames_after))
+        assert not np.any(monitor.array("actuator_positions", frames_after))
+        closed = list(range(max(k - 20, 40), k))
+        res = np.sqrt((monitor.array("residual_modes", closed).astype(float) ** 2).sum(axis=1).mean())
+        turb = np.sqrt((monitor.array("turbulence_modes", closed).astype(float) ** 2).sum(axis=1).mean())
+        assert res < 0.3 * turb                           # closed before the change
+
+
+def test_killed_node_restarts_and_rejoins_and_bad_messages_are_refused(cache_env):
+    import rclpy
+    from std_msgs.msg import Float32MultiArray
+
+    from soul_ao.nodes.base import LOOP_QOS
+    from soul_ao.nodes.messages import make_array_message
+
+    d = domain()
+    with LoopMonitor(("slopes", "strehl"), domain_id=d) as monitor, \
+            LoopGraph(overrides=SMALL, domain_id=d, env=cache_env) as graph:
+        assert monitor.wait_for("slopes", 40, 60), graph.log("wfs_camera")
+        graph.kill("controller")
+        assert ("controller", -9) in graph.poll()
+        time.sleep(0.5)
+        stalled = max(monitor.values["slopes"])
+        time.sleep(0.5)
+        assert max(monitor.values["slopes"]) == stalled             # lock-step: a dead peer stalls the loop
+        graph.restart("controller")
+        assert monitor.wait_for("slopes", stalled + 40, 60), graph.log("controller")
+        assert not graph.poll()
+        late = sorted(monitor.values["strehl"])[-20:]
+        assert monitor.array("strehl", late)[:, 0].mean() > 0.3          # closed again
+        # A wrong-size and a NaN message: refused with a log line naming topic and frame.
+        context = rclpy.Context()
+        rclpy.init(context=context, domain_id=d)
+        node = rclpy.create_node("bad_publisher", context=context)
+        pub = node.create_publisher(Float32MultiArray, "/soul/actuator_commands", LOOP_QOS)
+        pub.publish(make_array_message(999_999, np.zeros(5), ("actuators",)))
+        bad = np.zeros(672)
+        bad[3] = np.nan
+        pub.publish(make_array_message(999_998, bad, ("actuators",), check_finite=False))
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline and "999998" not in graph.log("asm"):
+            time.sleep(0.1)
+        node.destroy_node()
+        context.try_shutdown()
+        log = graph.log("asm")
+        assert "topic '/soul/actuator_commands' frame 999999: expected shape (672,), got (5,)" in log
+        assert "topic '/soul/actuator_commands' frame 999998: non-finite value nan" in log
+        assert not graph.poll()
+
+
+def test_executable_found_as_ros2_run_finds_it_starts_and_publishes(cache_env, tmp_path):
+    """`ros2 run soul_ao asm` resolution (ament index + lib/soul_ao), then start it and see it publish."""
+    try:
+        exe = find_executable("soul_ao", "asm")
+    except Exception as err:  # noqa: BLE001
+        pytest.skip(f"soul_ao not installed as a ROS package in this prefix: {err}")
+    d = domain()
+    env = {**ros_environment(d), **cache_env, "OPENBLAS_NUM_THREADS": "1"}
+    overrides = "[" + ",".join(f"'{o}'" for o in SMALL) + "]"
+    with LoopMonitor(("actuator_positions",), namespace="/bench", domain_id=d) as monitor:
+        proc = subprocess.Popen([str(exe), "--ros-args", "-r", "__ns:=/bench", "-r", "__node:=asm_a",
+                                 "-p", f"overrides:={overrides}", "-p", "stroke_limit_nm:=20000.0"],
+                                env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True)
+        try:
+            assert monitor.wait_for("actuator_positions", 2, 60)
+            assert sorted(monitor.values["actuator_positions"]) == [0, 1]          # the flat frames 0..d-1
+            with ParamClient("/bench/asm_a", domain_id=d) as client:
+                assert client.get(["stroke_limit_nm"]) == {"stroke_limit_nm": 20000.0}
+        finally:
+            os.killpg(proc.pid, 2)
+            out, _ = proc.communicate(timeout=20)
+        assert proc.returncode == 0, out
