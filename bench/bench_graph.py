@@ -95,7 +95,7 @@ def lockstep(overrides: list[str], model: str, n_frames: int) -> dict:
     with LoopMonitor(["slopes"], domain_id=domain, keep_values=False) as monitor, \
             LoopGraph(overrides=ov, domain_id=domain, max_frames=n_frames) as graph:
         wait_started(graph, monitor, 300)
-        k0, t0 = max(monitor.stamps["slopes"]), time.monotonic()
+        k0 = max(monitor.stamps["slopes"])
         graph.wait(3600)
         k1 = max(monitor.stamps["slopes"])
         t1 = max(s[1] for s in monitor.stamps["slopes"].values()) * 1e-9

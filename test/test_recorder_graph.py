@@ -40,8 +40,10 @@ def graph_bag(tmp_path_factory) -> tuple[Path, str]:
         rec = start(recorder_cmd("-o", str(bag)), env)
         procs.append(rec)
         wait_line(rec, "recording to", 30)
+        # the recorder runs apart here: hold the loop until it subscribes (LoopGraph(with_recorder) does this)
         loop = graph.LoopGraph(overrides=OVERRIDES, pacing="lockstep", domain_id=domain, max_frames=N_FRAMES,
-                               env={"SOUL_AO_CACHE": str(cache)})
+                               env={"SOUL_AO_CACHE": str(cache)},
+                               node_parameters={"turbulence_source": {"wait_for_subscribers": 2}})
         with loop:
             finished = loop.wait(60)
             logs = {n: [ln for ln in loop.log(n).splitlines() if "RTPS" not in ln][-3:] for n in graph.LOOP_NODES}

@@ -103,6 +103,8 @@ class LoopGraph:
         parameters = node_parameters or {}
         names = [*LOOP_NODES, *(["recorder"] if with_recorder else [])]
         self.nodes: list[NodeProcess] = [NodeProcess(n, NODE_MODULES[n], dict(parameters.get(n, {}))) for n in names]
+        if with_recorder:     # the loop waits for the recorder's subscriptions: recorded from frame 0
+            self.node("turbulence_source").parameters.setdefault("wait_for_subscribers", 2)
         self._params_file: Path | None = None
 
     # --- nodes -----------------------------------------------------------------------------------
@@ -345,7 +347,6 @@ class LoopMonitor:
             return np.stack([self.values[topic][k] for k in frames])
 
     def close(self) -> None:
-        import rclpy
         try:
             self.context.try_shutdown()
         finally:

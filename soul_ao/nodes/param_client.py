@@ -12,7 +12,7 @@ from typing import Any, Sequence
 
 import yaml
 
-from soul_ao.errors import ParameterError, SoulAOError
+from soul_ao.errors import ParameterError
 
 SERVICE_TIMEOUT_S = 10.0
 

@@ -18,6 +18,10 @@ restart of this node it is where the loop stands (the atmosphere is stepped forw
 same seed, so the turbulence continues as if the node had not died; live changes of seeing and wind
 are lost with the process). Frames the WFS has already measured are ignored by it.
 
+Audience: with ``wait_for_subscribers = n`` (default 1) the first frame is held until each of this
+node's topics has ``n`` subscribers: a recorder in the graph (``LoopGraph(with_recorder=True)`` sets
+2) then records the loop from frame 0.
+
 Live parameters: ``seeing_arcsec`` (double, ", at 500 nm), ``wind_speed_m_s`` and
 ``wind_direction_deg`` (double arrays, one value per layer).
 """
@@ -59,6 +63,8 @@ class TurbulenceSourceNode(LoopNode):
         self.frame_time_s = self.config.loop.frame_time_s
         self.subscribe_array("actuator_positions", (self.system.asm.n_actuators,), self.on_positions)
         self.t0: float | None = None
+        self.wait_for_subscribers = int(self.declare_parameter("wait_for_subscribers", 1).value)
+        self.audience_ready = self.wait_for_subscribers <= 0
         self.get_logger().info(f"turbulence source ready ({self.pacing}, {self.config.loop.frame_rate_hz:g} Hz, "
                                f"seeing {atm.seeing_arcsec}\")")
 
@@ -66,6 +72,20 @@ class TurbulenceSourceNode(LoopNode):
         super().start_timers()
         if self.pacing == "realtime":
             self.timer = self.create_timer(self.frame_time_s, self.on_tick)
+        if not self.audience_ready:
+            self.audience_timer = self.create_timer(0.05, self.check_audience)
+
+    def check_audience(self) -> None:
+        """Hold the first frame until every topic of this node has ``wait_for_subscribers`` readers."""
+        if self.audience_ready:
+            return
+        counts = [self._publishers_by_topic[t].get_subscription_count() for t in ("turbulence_opd", "turbulence_modes")]
+        if min(counts) >= self.wait_for_subscribers:
+            self.audience_ready = True
+            self.destroy_timer(self.audience_timer)
+            self.get_logger().info(f"{min(counts)} subscribers on each topic: starting")
+            if self.pacing == "lockstep":
+                self.release()
 
     # --- parameters ------------------------------------------------------------------------------
     def validate_changes(self, changes: dict[str, Any], merged: dict[str, Any]) -> None:
@@ -131,11 +151,11 @@ class TurbulenceSourceNode(LoopNode):
             self.finish()
 
     def release(self) -> None:
-        while self.ready is not None and self.ready.frame <= self.positions_seen:
+        while self.audience_ready and self.ready is not None and self.ready.frame <= self.positions_seen:
             self.publish_ready()
 
     def on_tick(self) -> None:
-        if self.ready is None:
+        if self.ready is None or not self.audience_ready:
             return
         now = time.perf_counter()
         if self.t0 is None:
