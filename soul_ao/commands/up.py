@@ -34,7 +34,7 @@ class _Stop(Exception):
 
 
 def main(args: argparse.Namespace) -> int:
-    from soul_ao.nodes.graph import LoopGraph, LoopMonitor
+    from soul_ao.nodes.graph import LOOP_NODES, LoopGraph, LoopMonitor
     from soul_ao.system import SoulSystem
 
     if args.frames < 0:
@@ -62,7 +62,8 @@ def main(args: argparse.Namespace) -> int:
         while True:
             time.sleep(args.period)
             dead = [(n, rc) for n, rc in graph.poll()]
-            if args.frames and len(dead) == len(graph.nodes) and all(rc == 0 for _, rc in dead):
+            finished = {n for n, rc in dead if rc == 0}
+            if args.frames and finished >= set(LOOP_NODES):       # the recorder is stopped below
                 print(f"done: {args.frames} frames in {time.monotonic() - started:.1f} s")
                 break
             failed = [(n, rc) for n, rc in dead if rc != 0 or not args.frames]
@@ -91,6 +92,11 @@ def main(args: argparse.Namespace) -> int:
         if monitor is not None:
             monitor.close()
         codes = graph.stop()
+        if args.record:
+            report = graph.log("recorder").splitlines()
+            start = next((i for i, line in enumerate(report) if "recorded" in line and "published" in line), None)
+            if start is not None:
+                print("\n".join(report[start:]))
         graph.close()
         for s, handler in old.items():
             signal.signal(s, handler)

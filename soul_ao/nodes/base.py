@@ -110,7 +110,9 @@ class LoopNode(Node):
         self.declare_parameter("pacing", "lockstep", ro)
         self.declare_parameter("max_frames", 0, ro)
         config_file = str(self.get_parameter("config_file").value or "")
-        overrides = [o for o in (self.get_parameter("overrides").value or []) if o]
+        # declared by type only (an empty list has no type for rcl): unset when no overrides are given
+        overrides_parameter = self.get_parameter_or("overrides", None)
+        overrides = [o for o in ((overrides_parameter.value if overrides_parameter else None) or []) if o]
         self.pacing = str(self.get_parameter("pacing").value)
         if self.pacing not in PACING_MODES:
             raise SoulAOError(f"parameter pacing: must be one of {', '.join(PACING_MODES)}, got {self.pacing!r}")
