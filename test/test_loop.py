@@ -135,3 +135,26 @@ def test_controller_refuses_bad_input_and_keeps_its_state(bright):
     with pytest.raises(ParameterError):
         controller.set_gains(gain=gains[:10])
     assert np.array_equal(controller.modal_command, before) and np.array_equal(controller.gain, gains)
+
+
+def test_fainter_star_and_noisier_detector_raise_the_fast_model_noise(bright):
+    """Live noise settings as the WFS node applies them: slope noise follows eqs. (1)-(3)."""
+    import dataclasses
+
+    wfs = bright.wfs
+    detector, photons = wfs.detector, wfs.photons
+    base = wfs.linear.slope_noise_std.copy()
+    try:
+        wfs.set_magnitude(bright.config.guide_star.magnitude_r + 2.5)        # 10x fewer photons
+        assert wfs.photons == pytest.approx(photons / 10)
+        fainter = wfs.linear.slope_noise_std.copy()
+        assert np.all(fainter > base)
+        # photon-noise dominated at R = 9 with 0.5 e- read noise: sigma^2 ~ 1/N, so ~ sqrt(10) more
+        assert np.median(fainter / base) == pytest.approx(np.sqrt(10), rel=0.15)
+        wfs.detector = dataclasses.replace(detector, read_noise_e=5.0)
+        wfs.set_magnitude(bright.config.guide_star.magnitude_r + 2.5)
+        assert np.all(wfs.linear.slope_noise_std > fainter)
+    finally:
+        wfs.detector = detector
+        wfs.set_magnitude(bright.config.guide_star.magnitude_r)
+    assert np.array_equal(wfs.linear.slope_noise_std, base)

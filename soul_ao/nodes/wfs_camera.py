@@ -20,6 +20,7 @@ Live parameters: ``magnitude_r`` (guide star, mag), ``read_noise_e`` (e- rms), `
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from typing import Any
@@ -77,9 +78,8 @@ class WfsCameraNode(LoopNode):
         state = (float(values["magnitude_r"]), float(values["read_noise_e"]), bool(values["excess_noise"]))
         if state == self.applied:
             return
-        wfs.detector.read_noise_e = state[1]
-        wfs.detector.excess_noise = state[2]
-        wfs.set_magnitude(state[0])     # flux, and the fast model's noise
+        wfs.detector = dataclasses.replace(wfs.detector, read_noise_e=state[1], excess_noise=state[2])
+        wfs.set_magnitude(state[0])     # flux, and the fast model's noise (from the new detector too)
         self.applied = state
 
     # --- frames ----------------------------------------------------------------------------------
