@@ -21,7 +21,24 @@ import yaml
 
 from soul_ao.errors import ConfigError
 
-DEFAULT_CONFIG_PATH = Path(__file__).resolve().parent.parent / "config" / "soul.yaml"
+
+
+def default_config_path() -> Path:
+    """The built-in ``config/soul.yaml``: in the source tree, else installed under ``share/soul_ao/``.
+
+    A source or editable install reads the repository's file; a wheel or a ``colcon build`` installs
+    it as ``<prefix>/share/soul_ao/config/soul.yaml``, ``<prefix>`` being four levels above this
+    module (``<prefix>/lib/pythonX.Y/site-packages/soul_ao/config.py``).
+    """
+    here = Path(__file__).resolve()
+    candidates = [here.parent.parent / "config" / "soul.yaml"]
+    if len(here.parents) > 4:
+        candidates.append(here.parents[4] / "share" / "soul_ao" / "config" / "soul.yaml")
+    for path in candidates:
+        if path.is_file():
+            return path
+    raise ConfigError(f"built-in configuration not found (looked in {', '.join(map(str, candidates))}); "
+                      "reinstall soul_ao")
 WFS_MODELS = ("pyramid", "shack_hartmann", "fast")
 LIMIT_ACTIONS = ("clip", "open_loop")
 SCIENCE_BANDS = ("H", "J", "FeII")
@@ -341,7 +358,7 @@ def load_config(path: str | Path | None = None, overrides: Sequence[str] | Seque
     Raises:
         ConfigError: naming the key and the reason.
     """
-    data = _read_yaml(DEFAULT_CONFIG_PATH)
+    data = _read_yaml(default_config_path())
     if path is not None:
         data = _merge(data, _read_yaml(Path(path)))
     for override in overrides:

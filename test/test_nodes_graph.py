@@ -59,7 +59,7 @@ def run_graph(cache_env, n_frames: int = N_FRAMES, **kw):
     """Run a lock-step graph for ``n_frames`` frames; return the monitor's arrays per topic."""
     d = domain()
     with LoopMonitor(TOPICS, domain_id=d) as monitor:
-        with LoopGraph(overrides=SMALL, domain_id=d, max_frames=n_frames, env=cache_env, **kw) as graph:
+        with LoopGraph(overrides=SMALL, domain_id=d, max_frames=n_frames, env=cache_env, observers=1, **kw) as graph:
             finished = graph.wait(90)
             codes = graph.poll()
             logs = {n.name: graph.log(n.name) for n in graph.nodes}
@@ -118,7 +118,7 @@ def test_two_lockstep_runs_with_one_seed_are_identical(graph_run, cache_env):
 def test_live_parameters_take_effect_at_a_logged_frame_and_bad_ones_are_refused(cache_env):
     d = domain()
     with LoopMonitor(("residual_modes", "turbulence_modes", "actuator_positions"), domain_id=d) as monitor, \
-            LoopGraph(overrides=SMALL, domain_id=d, env=cache_env) as graph:
+            LoopGraph(overrides=SMALL, domain_id=d, env=cache_env, observers=1) as graph:
         assert monitor.wait_for("residual_modes", 60, 60), graph.log("wfs_camera")
         with ParamClient("controller", domain_id=d) as client:
             before = client.get(["gain", "gain_scale", "forgetting_factor"])
@@ -201,17 +201,13 @@ def test_killed_node_restarts_and_rejoins_and_bad_messages_are_refused(cache_env
         assert not graph.poll()
 
 
-def test_executable_found_as_ros2_run_finds_it_starts_and_publishes(cache_env, tmp_path):
-    """`ros2 run soul_ao asm` resolution (ament index + lib/soul_ao), then start it and see it publish."""
-    try:
-        exe = find_executable("soul_ao", "asm")
-    except Exception as err:  # noqa: BLE001
-        pytest.skip(f"soul_ao not installed as a ROS package in this prefix: {err}")
+def start_asm_and_see_it_publish(exe, env, command_prefix=()):
+    """Start the ``asm`` program with remaps and a parameter; it must publish its flat frames 0, 1."""
     d = domain()
-    env = {**ros_environment(d), **cache_env, "OPENBLAS_NUM_THREADS": "1"}
+    env = {**env, "ROS_DOMAIN_ID": str(d)}
     overrides = "[" + ",".join(f"'{o}'" for o in SMALL) + "]"
     with LoopMonitor(("actuator_positions",), namespace="/bench", domain_id=d) as monitor:
-        proc = subprocess.Popen([str(exe), "--ros-args", "-r", "__ns:=/bench", "-r", "__node:=asm_a",
+        proc = subprocess.Popen([*command_prefix, str(exe), "--ros-args", "-r", "__ns:=/bench", "-r", "__node:=asm_a",
                                  "-p", f"overrides:={overrides}", "-p", "stroke_limit_nm:=20000.0"],
                                 env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True)
         try:
@@ -223,3 +219,34 @@ def test_executable_found_as_ros2_run_finds_it_starts_and_publishes(cache_env, t
             os.killpg(proc.pid, 2)
             out, _ = proc.communicate(timeout=20)
         assert proc.returncode == 0, out
+
+
+def test_executable_found_as_ros2_run_finds_it_starts_and_publishes(cache_env, tmp_path):
+    """`ros2 run soul_ao asm` resolution (ament index + lib/soul_ao), then start it and see it publish."""
+    try:
+        exe = find_executable("soul_ao", "asm")
+    except Exception as err:  # noqa: BLE001
+        pytest.skip(f"soul_ao not installed as a ROS package in this prefix: {err}")
+    start_asm_and_see_it_publish(exe, {**ros_environment(), **cache_env, "OPENBLAS_NUM_THREADS": "1"})
+
+
+def test_colcon_built_node_found_as_ros2_run_finds_it_starts_and_publishes(cache_env, tmp_path):
+    """After `colcon build` and `source install/setup.bash`, the node ros2run finds starts and publishes."""
+    from test_packaging import _colcon, _copy_sources
+
+    if _colcon() is None:
+        pytest.skip("colcon not installed (pip install colcon-common-extensions)")
+    _copy_sources(tmp_path)
+    env = {k: v for k, v in os.environ.items() if k != "AMENT_PREFIX_PATH"}
+    built = subprocess.run([_colcon(), "--log-base", "log", "build", "--base-paths", "src", "--build-base", "build",
+                            "--install-base", "install"], cwd=tmp_path, env=env, capture_output=True, text=True,
+                           timeout=180)
+    assert built.returncode == 0, built.stdout + built.stderr
+    setup = tmp_path / "install" / "setup.bash"
+    search_path = subprocess.run(["bash", "-c", f'source "{setup}" && printf %s "$AMENT_PREFIX_PATH"'], env=env,
+                                 capture_output=True, text=True, timeout=30).stdout
+    exe = find_executable("soul_ao", "asm", search_path=search_path)
+    assert exe == tmp_path / "install" / "soul_ao" / "lib" / "soul_ao" / "asm"
+    # run it as a user would: in a shell that sourced the install (PYTHONPATH, AMENT_PREFIX_PATH)
+    start_asm_and_see_it_publish(exe, {**ros_environment(), **cache_env, "OPENBLAS_NUM_THREADS": "1"},
+                                 ("bash", "-c", f'source "{setup}" && exec "$0" "$@"'))

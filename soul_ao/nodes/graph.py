@@ -20,6 +20,7 @@ stepped forward). A node dead for more than 100 frames of another node's output 
 
 from __future__ import annotations
 
+import copy
 import os
 import signal
 import subprocess
@@ -35,6 +36,8 @@ import yaml
 from soul_ao.errors import SoulAOError
 from soul_ao.nodes.ros_env import ros_environment
 
+#: Reader queue of :class:`LoopMonitor` (frames it can fall behind without losing any).
+MONITOR_QUEUE_DEPTH = 10000
 #: The loop's nodes in the order the light travels; the recorder is added by name.
 LOOP_NODES = ("turbulence_source", "wfs_camera", "controller", "asm")
 #: node name -> module run with ``python -m``.
@@ -76,6 +79,8 @@ class LoopGraph:
         pacing: ``lockstep`` or ``realtime``.
         domain_id: ROS_DOMAIN_ID of the processes (None = inherit).
         with_recorder: also start the ``recorder`` node.
+        observers: processes besides the nodes (a :class:`LoopMonitor` subscribed to a turbulence topic)
+            that the loop waits for before its first frame.
         extra_ros_args: more ``--ros-args`` arguments given to every node.
         max_frames: the nodes stop after this many frames (0 = run until stopped).
         node_parameters: per-node parameters, ``{"controller": {"gain_scale": 0.5}}``.
@@ -85,7 +90,7 @@ class LoopGraph:
 
     def __init__(self, config_path: str | os.PathLike[str] | None = None, overrides: Sequence[str] = (), *,
                  namespace: str = "/soul", pacing: str = "lockstep", domain_id: int | None = None,
-                 with_recorder: bool = False, extra_ros_args: Sequence[str] = (), max_frames: int = 0,
+                 with_recorder: bool = False, observers: int = 0, extra_ros_args: Sequence[str] = (), max_frames: int = 0,
                  node_parameters: dict[str, dict[str, Any]] | None = None,
                  log_dir: str | os.PathLike[str] | None = None, env: dict[str, str] | None = None) -> None:
         if pacing not in ("lockstep", "realtime"):
@@ -103,8 +108,10 @@ class LoopGraph:
         parameters = node_parameters or {}
         names = [*LOOP_NODES, *(["recorder"] if with_recorder else [])]
         self.nodes: list[NodeProcess] = [NodeProcess(n, NODE_MODULES[n], dict(parameters.get(n, {}))) for n in names]
-        if with_recorder:     # the loop waits for the recorder's subscriptions: recorded from frame 0
-            self.node("turbulence_source").parameters.setdefault("wait_for_subscribers", 2)
+        # The loop waits for its observers' subscriptions, so they see it from frame 0.
+        audience = 1 + int(observers) + int(with_recorder)
+        if audience > 1:
+            self.node("turbulence_source").parameters.setdefault("wait_for_subscribers", audience)
         self._params_file: Path | None = None
 
     # --- nodes -----------------------------------------------------------------------------------
@@ -296,14 +303,18 @@ class LoopMonitor:
                     return
                 with self._lock:
                     self.stamps[topic][frame] = (int(info["source_timestamp"]), int(info["received_timestamp"]))
-                    copy = values.copy()
+                    kept = values.copy()
                     if keep_values:
-                        self.values[topic][frame] = copy
-                    self.last[topic] = (frame, copy)
+                        self.values[topic][frame] = kept
+                    self.last[topic] = (frame, kept)
             return callback
 
+        # A deep reader queue: an observer that falls behind (a busy machine) must not lose frames.
+        monitor_qos = copy.copy(LOOP_QOS)
+        monitor_qos.depth = MONITOR_QUEUE_DEPTH
         for topic in topics:
-            self.node.create_subscription(Float32MultiArray, f"{self.namespace}/{topic}", array_callback(topic), LOOP_QOS)
+            self.node.create_subscription(Float32MultiArray, f"{self.namespace}/{topic}", array_callback(topic),
+                                          monitor_qos)
 
         def on_event(msg: Any) -> None:
             with self._lock:

@@ -18,9 +18,9 @@ restart of this node it is where the loop stands (the atmosphere is stepped forw
 same seed, so the turbulence continues as if the node had not died; live changes of seeing and wind
 are lost with the process). Frames the WFS has already measured are ignored by it.
 
-Audience: with ``wait_for_subscribers = n`` (default 1) the first frame is held until each of this
-node's topics has ``n`` subscribers: a recorder in the graph (``LoopGraph(with_recorder=True)`` sets
-2) then records the loop from frame 0.
+Audience: with ``wait_for_subscribers = n`` (default 1) the first frame is held until one of this
+node's topics has ``n`` subscribers (the WFS and ``n - 1`` observers: a recorder, a monitor), so
+that they see the loop from frame 0 (``LoopGraph(observers=...)`` sets it).
 
 Live parameters: ``seeing_arcsec`` (double, ", at 500 nm), ``wind_speed_m_s`` and
 ``wind_direction_deg`` (double arrays, one value per layer).
@@ -76,14 +76,14 @@ class TurbulenceSourceNode(LoopNode):
             self.audience_timer = self.create_timer(0.05, self.check_audience)
 
     def check_audience(self) -> None:
-        """Hold the first frame until every topic of this node has ``wait_for_subscribers`` readers."""
+        """Hold the first frame until a topic of this node has ``wait_for_subscribers`` readers."""
         if self.audience_ready:
             return
         counts = [self._publishers_by_topic[t].get_subscription_count() for t in ("turbulence_opd", "turbulence_modes")]
-        if min(counts) >= self.wait_for_subscribers:
+        if max(counts) >= self.wait_for_subscribers:
             self.audience_ready = True
             self.destroy_timer(self.audience_timer)
-            self.get_logger().info(f"{min(counts)} subscribers on each topic: starting")
+            self.get_logger().info(f"{max(counts)} subscribers: starting")
             if self.pacing == "lockstep":
                 self.release()
 
