@@ -91,16 +91,12 @@ def load_basis(config: SoulConfig, asm: AdaptiveSecondary, cache: CalibrationCac
     m2c = arrays["modes_to_commands"]
     modes_opd = 2.0 * asm.influence @ m2c
     # Re-orthonormalise on the loop's grid (Cholesky keeps the modes' order and nesting).
-    gram = modes_opd.T @ modes_opd / pupil_size(asm)
+    gram = modes_opd.T @ modes_opd / asm.pupil.n_valid
     lower = np.linalg.cholesky(gram)
     correction = np.linalg.inv(lower).T
     return ModalBasis(modes_opd=modes_opd @ correction, modes_to_commands=m2c @ correction,
                       variance_nm2=arrays["variance_nm2_r0_1m"] * r0 ** (-5 / 3),
                       opd_per_position=2.0 * asm.influence)
-
-
-def pupil_size(asm: AdaptiveSecondary) -> int:
-    return asm.pupil.n_valid
 
 
 class WavefrontSensing:

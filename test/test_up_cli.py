@@ -16,9 +16,7 @@ pytest.importorskip("rclpy")
 from soul_ao.config import load_config  # noqa: E402
 from soul_ao.nodes.ros_env import ros_environment, unique_domain_id  # noqa: E402
 from soul_ao.system import SoulSystem  # noqa: E402
-
-SMALL = ("wfs.n_subapertures=20", "wfs.pupil_separation_subap=24", "wfs.detector_pixels=60",
-         "modes.n_modes=150", "controller.n_controlled=120")
+from test_nodes_graph import SMALL  # noqa: E402  (the small system of the graph tests)
 
 
 @pytest.fixture(scope="module")

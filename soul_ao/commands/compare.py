@@ -11,8 +11,6 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-import numpy as np
-
 from soul_ao.commands.analyze import _group_label, add_bag_analysis_arguments, summarize
 
 HELP = "compare two bags: table of SR, residual and force power difference, PNGs like the paper's Figs. 5-7"
