@@ -40,6 +40,7 @@ from soul_ao.nodes.messages import make_array_message, parse_array_message
 import rclpy
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
 from rclpy.duration import Duration
+from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy_impl
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -137,6 +138,7 @@ class LoopNode(Node):
         self.missed = 0
         self.late = 0
         self.refused = 0
+        self.publish_errors = 0
         self.process_ms = LatencyWindow()
         self._diag_t0 = time.monotonic()
         self._diag_frames0 = 0
@@ -229,7 +231,15 @@ class LoopNode(Node):
         return pub
 
     def publish_array(self, topic: str, frame: int, array: np.ndarray, labels: Sequence[str]) -> None:
-        self._publishers_by_topic[topic].publish(make_array_message(frame, array, labels))
+        """Publish one frame; a middleware refusal (e.g. a full history on an overloaded machine) is
+        counted in the diagnostics and logged, and the node goes on with the next frame."""
+        try:
+            self._publishers_by_topic[topic].publish(make_array_message(frame, array, labels))
+        except _rclpy_impl.RCLError as err:
+            self.publish_errors += 1
+            if self.publish_errors == 1 or self.publish_errors % 100 == 0:
+                self.get_logger().error(f"topic '{self.resolve_topic_name(topic)}' frame {frame}: not published "
+                                        f"({err}); {self.publish_errors} publish errors so far")
 
     def subscribe_array(self, topic: str, shape: tuple[int, ...] | None,
                         handler: Callable[[int, np.ndarray, int], None]) -> Any:
@@ -273,7 +283,7 @@ class LoopNode(Node):
         self._diag_t0, self._diag_frames0 = now, self.frames_done
         payload = {"node": self.get_fully_qualified_name(), "pacing": self.pacing, "frame": self.last_frame,
                    "frames": self.frames_done, "rate_hz": round(rate, 2), "missed": self.missed,
-                   "late": self.late, "refused": self.refused,
+                   "late": self.late, "refused": self.refused, "publish_errors": self.publish_errors,
                    "process_ms": self.process_ms.summary(), **self.extra_diagnostics()}
         self.diag_pub.publish(event_message(payload))
 
