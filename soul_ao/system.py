@@ -70,12 +70,17 @@ def wfs_photons_per_frame(config: SoulConfig, pupil: Pupil, magnitude_r: float |
                              area_m2=pupil.area_m2, throughput=w.throughput, frame_time_s=config.loop.frame_time_s)
 
 
+def mirror_geometry(config: SoulConfig) -> dict:
+    """What of the ASM's configuration the calibration depends on (its limits do not count)."""
+    return {"n_actuators": config.asm.n_actuators, "coupling": config.asm.coupling}
+
+
 def load_basis(config: SoulConfig, asm: AdaptiveSecondary, cache: CalibrationCache) -> ModalBasis:
     """KL basis for the configuration, built on an 80-pixel grid and evaluated on the loop's grid."""
     modal_pupil = Pupil(config.telescope.diameter_m, config.telescope.obscuration,
                         min(MODAL_PUPIL_PIXELS, config.pupil_pixels))
     r0 = r0_from_seeing(config.atmosphere.seeing_arcsec)
-    description = {"what": "kl_basis", "telescope": config.to_dict()["telescope"], "asm": config.to_dict()["asm"],
+    description = {"what": "kl_basis", "telescope": config.to_dict()["telescope"], "asm": mirror_geometry(config),
                    "n_modes": config.modes.n_modes, "outer_scale_m": config.atmosphere.outer_scale_m,
                    "modal_pupil": modal_pupil.n_pixels}
 
@@ -123,7 +128,7 @@ class WavefrontSensing:
             self.pyramid = make_pyramid(config, pupil)
             sense = lambda opd: self.pyramid.measure(opd, self.photons)  # noqa: E731 - noiseless
         description = {"what": "interaction", "model": "sh" if self.model == "shack_hartmann" else "pyramid",
-                       **{k: config.to_dict()[k] for k in ("telescope", "wfs", "asm")},
+                       **{k: config.to_dict()[k] for k in ("telescope", "wfs")}, "asm": mirror_geometry(config),
                        "n_modes": config.modes.n_modes, "outer_scale_m": config.atmosphere.outer_scale_m,
                        "amplitude_nm": config.calibration.amplitude_nm}
         description["wfs"] = {k: v for k, v in description["wfs"].items() if k != "model"}

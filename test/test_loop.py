@@ -158,3 +158,28 @@ def test_fainter_star_and_noisier_detector_raise_the_fast_model_noise(bright):
         wfs.detector = detector
         wfs.set_magnitude(bright.config.guide_star.magnitude_r)
     assert np.array_equal(wfs.linear.slope_noise_std, base)
+
+
+def test_asm_limits_clip_or_open_the_loop(cache):
+    """The ASM never holds a shape beyond its limits: with `clip` the forces stay within the limit;
+    with `open_loop` the first violation flattens the mirror and opens the loop (the paper's failed
+    bootstrap at R = 14.3 is this event)."""
+    limit = 0.02                                       # N: far below what the loop asks (~0.08 N rms)
+    clip = SoulSystem.build(load_config(overrides=[f"asm.force_limit_n={limit}"]), cache)
+    loop = LockstepLoop(clip)
+    results = [loop.step() for _ in range(40)]
+    assert any(r.applied.report.n_force_clipped for r in results)
+    assert max(np.abs(r.mirror.forces_n).max() for r in results) <= limit * (1 + 1e-5)
+    assert loop.controller.loop_closed
+
+    opening = SoulSystem.build(load_config(overrides=[f"asm.force_limit_n={limit}", "asm.limit_action=open_loop"]),
+                               cache)
+    loop = LockstepLoop(opening)
+    results = [loop.step() for _ in range(40)]
+    k = opening.mirror.opened_at_frame
+    assert k is not None and not loop.controller.loop_closed
+    for r in results[k:]:
+        assert not r.applied.positions_nm.any()                       # flat from the violation on
+    assert not results[-1].mirror.positions_nm.any()
+    summary = loop.run(1)
+    assert summary.loop_opened_at_frame == k and "loop OPENED" in summary.format()
