@@ -86,14 +86,9 @@ class AsmNode(LoopNode):
             self.next_frame = min(self.commands)
             self.publish_event("started", self.next_frame, pacing=self.pacing)
         while self.next_frame is not None:
-            k = self.next_frame
-            if k not in self.commands:
-                if self.pacing == "realtime" and self.commands:
-                    newer = min(self.commands)
-                    self.missed += newer - k
-                    k = self.next_frame = newer
-                else:
-                    return
+            k = self.next_pending(self.commands)
+            if k is None:
+                return
             self.apply(k, self.commands.pop(k))
             self.next_frame = k + 1
             if self.max_frames and self.next_frame >= self.max_frames:

@@ -269,6 +269,21 @@ class LoopNode(Node):
                    "stamp_ns": time.time_ns(), **fields}
         self.events_pub.publish(event_message(payload))
 
+    def next_pending(self, pending: dict[int, Any]) -> int | None:
+        """The frame to process next from ``pending`` (frame -> input), or None to wait for it.
+
+        In lock-step the node waits for frame ``next_frame``; in real time a frame that never came is
+        skipped for the oldest one waiting, and the skipped frames count as missed deadlines.
+        """
+        k = self.next_frame
+        if k not in pending:
+            if self.pacing != "realtime" or not pending:
+                return None
+            newer = min(pending)
+            self.missed += newer - k
+            k = self.next_frame = newer
+        return k
+
     def frame_done(self, frame: int, started_s: float) -> None:
         self.frames_done += 1
         self.last_frame = frame

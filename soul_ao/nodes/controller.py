@@ -201,14 +201,9 @@ class ControllerNode(LoopNode):
 
     def run(self) -> None:
         while self.next_frame is not None:
-            k = self.next_frame
-            if k not in self.slopes:
-                if self.pacing == "realtime" and self.slopes:
-                    newer = min(self.slopes)
-                    self.missed += newer - k
-                    k = self.next_frame = newer
-                else:
-                    return
+            k = self.next_pending(self.slopes)
+            if k is None:
+                return
             if self.pacing == "lockstep" and k > self.start_frame and self.limits_seen < k - 1:
                 return                                       # wait for the ASM's verdict on command k - 1
             self.step(k, self.slopes.pop(k))
