@@ -60,6 +60,8 @@ EVENTS_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100, reliability=
 EVENTS_TOPIC = "loop_events"
 DIAGNOSTICS_TOPIC = "loop_diagnostics"
 DIAGNOSTICS_PERIOD_S = 1.0
+#: Seconds a node keeps its writers after max_frames, for readers that matched late.
+FINISH_LINGER_S = 1.0
 
 
 def event_message(payload: dict[str, Any]) -> String:
@@ -372,6 +374,9 @@ def run_node(node_class: type[LoopNode], args: Sequence[str] | None = None) -> i
         while not node.finished.done():      # (without a timeout, Kilted's EventsExecutor busy-waits)
             executor.spin_until_future_complete(node.finished, timeout_sec=1.0)
         if node.finished.done():
+            # Stay a moment after the last frame: an observer whose reader matched this node's
+            # writers late (discovery is asynchronous) still gets the history (transient-local).
+            time.sleep(FINISH_LINGER_S)
             node.wait_all_acked()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
