@@ -15,7 +15,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from soul_ao.nodes.messages import decode_cdr, encode_cdr, make_array_message, parse_array_message
+from soul_ao.frame_messages import decode_cdr, encode_cdr, make_array_message, parse_array_message
 
 CASES: list[tuple[str, tuple[int, ...], tuple[str, ...]]] = [
     ("actuators", (672,), ("actuators",)),

@@ -44,7 +44,7 @@ PUBLISHER = textwrap.dedent(
     from rclpy.task import Future
     from rclpy.experimental import EventsExecutor
     from std_msgs.msg import Float32MultiArray
-    from soul_ao.nodes.messages import make_array_message
+    from soul_ao.frame_messages import make_array_message
     name, n_frames, rate, specs = sys.argv[1], int(sys.argv[2]), float(sys.argv[3]), eval(sys.argv[4])
     rclpy.init()
     node = Node('fake_' + name, namespace='/soul')

@@ -57,6 +57,15 @@ controller:
   profile: commissioning         # integrator | commissioning | fit_40x40_0.6 | fit_40x40_1.4 | fit_20x20 | fit_10x10 | soul_groups
   gain: 0.4                      # per-mode integrator gain (scalar for all modes)
 
+safety:                          # the RTC's divergence guard: open the loop and flatten the mirror when, loop closed,
+  residual_limit_nm: 5000.0      # [nm rms] the measured modal residual |B s| (sum over modes) exceeds this
+  command_limit_nm: 10000.0      # [nm rms] or the actuator commands (rms over actuators, surface) exceed this
+  trip_frames: 20                # for this many frames in a row (re-closing is an operator action)
+
+telemetry:                       # topics only the recorder and observers read (not the loop)
+  batch_frames: 50               # residual_modes, strehl, modal_measurement, modal_command, actuator_forces: N frames a message
+  image_every_frames: 10         # mirror_opd and wfs_frame every N frames (0 = never); turbulence_opd goes every frame (the WFS reads it)
+
 science:
   band: H                        # H (1650 nm) | J (1250 nm) | FeII (1644 nm)
   psf_every_frames: 10           # long-exposure PSF accumulated every N frames

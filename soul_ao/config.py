@@ -186,6 +186,32 @@ class ControllerConfig:
 
 
 @dataclass(frozen=True)
+class SafetyConfig:
+    """The RTC's divergence guard (:mod:`soul_ao.physics.safety`): limits on the closed loop."""
+
+    residual_limit_nm: float = 5000.0
+    command_limit_nm: float = 10000.0
+    trip_frames: int = 20
+
+    def check(self) -> None:
+        _require(self.residual_limit_nm > 0, "safety.residual_limit_nm", "must be > 0 nm")
+        _require(self.command_limit_nm > 0, "safety.command_limit_nm", "must be > 0 nm")
+        _require(self.trip_frames >= 1, "safety.trip_frames", "must be >= 1")
+
+
+@dataclass(frozen=True)
+class TelemetryConfig:
+    """How the nodes publish what only the recorder and observers read (see soul_ao.nodes.base)."""
+
+    batch_frames: int = 50
+    image_every_frames: int = 10
+
+    def check(self) -> None:
+        _require(self.batch_frames >= 1, "telemetry.batch_frames", "must be >= 1")
+        _require(self.image_every_frames >= 0, "telemetry.image_every_frames", "must be >= 0 (0 = never)")
+
+
+@dataclass(frozen=True)
 class ScienceConfig:
     band: str = "H"
     psf_every_frames: int = 10
@@ -218,6 +244,8 @@ class SoulConfig:
     asm: AsmConfig = field(default_factory=AsmConfig)
     modes: ModesConfig = field(default_factory=ModesConfig)
     controller: ControllerConfig = field(default_factory=ControllerConfig)
+    safety: SafetyConfig = field(default_factory=SafetyConfig)
+    telemetry: TelemetryConfig = field(default_factory=TelemetryConfig)
     science: ScienceConfig = field(default_factory=ScienceConfig)
     calibration: CalibrationConfig = field(default_factory=CalibrationConfig)
 

@@ -101,6 +101,7 @@ class LockstepLoop:
         self.science: ScienceCamera = make_science(self.config, system.pupil)
         self.frame = 0
         self._held = {m.frame: m for m in self.asm.initial()}
+        self.safety_trip: tuple[int, str] | None = None     # (frame, reason) of the guard's first trip
         self.stats = LoopStatistics(system.basis.n_modes, start_frame=discard_frames)
 
     @property
@@ -113,6 +114,8 @@ class LockstepLoop:
         mirror = self._held.pop(k)
         wfs = self.wfs.measure(turbulence, mirror.positions_nm)
         rtc = self.rtc.step(k, wfs.slopes)
+        if rtc.safety_trip is not None and self.safety_trip is None:
+            self.safety_trip = (k, rtc.safety_trip)
         applied = self.asm.command(k, rtc.commands_nm)
         if self.asm.loop_opened_at_frame is not None and self.controller.loop_closed:
             self.controller.open_loop()
@@ -152,6 +155,7 @@ class RunSummary:
     clipped_frames: int
     loop_opened_at_frame: int | None
     frames_per_s: float
+    safety_trip: tuple[int, str] | None = None
 
     @classmethod
     def from_loop(cls, loop: LockstepLoop, frames_per_s: float) -> "RunSummary":
@@ -166,7 +170,7 @@ class RunSummary:
                    marechal_strehl=marechal_strehl(stats.residual_rms_nm, wavelength),
                    residual_rms_nm=stats.residual_rms_nm, mode_range_rms_nm=ranges, force_rms_n=stats.force_rms_n,
                    clipped_frames=stats.clipped_frames, loop_opened_at_frame=loop.asm.loop_opened_at_frame,
-                   frames_per_s=frames_per_s)
+                   frames_per_s=frames_per_s, safety_trip=loop.safety_trip)
 
     def format(self) -> str:
         lines = [f"frames: {self.frames} ({self.counted_frames} counted), WFS model: {self.wfs_model}",
@@ -178,5 +182,7 @@ class RunSummary:
                      f"{self.clipped_frames}")
         if self.loop_opened_at_frame is not None:
             lines.append(f"ASM limits exceeded: loop OPENED at frame {self.loop_opened_at_frame}")
+        if self.safety_trip is not None:
+            lines.append(f"safety: loop OPENED at frame {self.safety_trip[0]}: {self.safety_trip[1]}")
         lines.append(f"speed: {self.frames_per_s:.0f} frames/s")
         return "\n".join(lines)

@@ -19,6 +19,7 @@ import numpy as np
 
 from soul_ao.physics.asm import LimitReport
 from soul_ao.physics.controller import ModalController
+from soul_ao.physics.safety import DivergenceGuard
 from soul_ao.physics.science import marechal_strehl, SCIENCE_BANDS_NM
 from soul_ao.system import SoulSystem, make_atmosphere, make_controller
 
@@ -108,19 +109,28 @@ class ControllerFrame:
     modal_measurement_nm: np.ndarray    # float32 B s
     modal_command_nm: np.ndarray        # float32 m(k)
     commands_nm: np.ndarray             # float32 c(k) = M m(k), surface positions
+    safety_trip: str | None = None      # why the divergence guard opened the loop at this frame
 
 
 class ControllerStage:
-    """SOUL's RTC: slopes -> B s -> leaky integrator -> M m."""
+    """SOUL's RTC: slopes -> B s -> leaky integrator -> M m, watched by the divergence guard."""
 
     def __init__(self, system: SoulSystem, controller: ModalController | None = None) -> None:
         self.system = system
         self.controller = controller or make_controller(system.config, system.basis, system.wfs.interaction)
+        safety = system.config.safety
+        self.guard = DivergenceGuard(safety.residual_limit_nm, safety.command_limit_nm, safety.trip_frames)
 
     def step(self, frame: int, slopes: np.ndarray) -> ControllerFrame:
-        commands = self.controller.step(np.asarray(slopes, dtype=np.float64))
-        return ControllerFrame(frame, transported(self.controller.modal_measurement),
-                               transported(self.controller.modal_command), transported(commands))
+        rtc = self.controller
+        commands = rtc.step(np.asarray(slopes, dtype=np.float64))
+        trip = self.guard.check(rtc.modal_measurement, commands) if rtc.loop_closed else None
+        if trip is not None:
+            log.warning("frame %d: %s", frame, trip)
+            rtc.open_loop()
+            commands = np.zeros_like(commands)         # m = 0: the mirror is flattened from k + d
+        return ControllerFrame(frame, transported(rtc.modal_measurement), transported(rtc.modal_command),
+                               transported(commands), trip)
 
 
 @dataclass(frozen=True)

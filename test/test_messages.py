@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from soul_ao.errors import NonFiniteError, ShapeError
-from soul_ao.nodes.messages import (
+from soul_ao.frame_messages import (
     FrameStatus,
     FrameTracker,
     decode_cdr,

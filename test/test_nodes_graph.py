@@ -163,7 +163,7 @@ def test_killed_node_restarts_and_rejoins_and_bad_messages_are_refused(cache_env
     from std_msgs.msg import Float32MultiArray
 
     from soul_ao.nodes.base import LOOP_QOS
-    from soul_ao.nodes.messages import make_array_message
+    from soul_ao.frame_messages import make_array_message
 
     d = domain()
     with LoopMonitor(("slopes", "strehl"), domain_id=d) as monitor, \

@@ -52,8 +52,9 @@ def test_recorder_reports_published_equals_recorded_at_1khz(live_bag) -> None:
     bag, out = live_bag
     for name in FAKE_TOPICS:
         row = next(line for line in out.splitlines() if line.startswith(f"/soul/{name} "))
-        recorded, published, missing, repeated = row.split()[1:5]
-        assert (int(recorded), int(published), int(missing), int(repeated)) == (N_FRAMES, N_FRAMES, 0, 0), row
+        recorded, frames, published, missing, repeated = row.split()[1:6]
+        assert (int(recorded), int(frames), int(published), int(missing), int(repeated)) == \
+            (N_FRAMES, N_FRAMES, N_FRAMES, 0, 0), row
     report = yaml.safe_load(yaml.safe_load((bag / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
                             ["custom_data"]["soul_ao.recorder.report"])
     assert {r["topic"]: r.get("published") for r in report}["/soul/mirror_opd"] == N_FRAMES

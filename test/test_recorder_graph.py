@@ -16,8 +16,10 @@ graph = pytest.importorskip("soul_ao.nodes.graph")
 
 N_FRAMES = 300
 OVERRIDES = ["wfs.n_subapertures=10", "modes.n_modes=60", "controller.n_controlled=50", "wfs.model=fast"]
-LOOP_TOPICS = ("turbulence_opd", "turbulence_modes", "slopes", "residual_modes", "strehl", "modal_measurement",
-               "modal_command", "actuator_commands", "actuator_positions", "actuator_forces", "mirror_opd")
+BATCH_FRAMES, IMAGE_EVERY = 50, 10               # the default telemetry.batch_frames and image_every_frames
+TELEMETRY_TOPICS = ("residual_modes", "strehl", "modal_measurement", "modal_command", "actuator_forces")
+LOOP_TOPICS = ("turbulence_opd", "turbulence_modes", "slopes", "actuator_commands", "actuator_positions",
+               "asm_limits", *TELEMETRY_TOPICS)
 
 
 @pytest.fixture(scope="module")
@@ -61,8 +63,14 @@ def test_graph_bag_published_equals_recorded(graph_bag) -> None:
                                                   ["soul_ao.recorder.report"])}
     for name in LOOP_TOPICS:
         r = rows[f"/soul/{name}"]
-        assert r["recorded"] == r["published"] and r["missing"] == 0 and r["repeated"] == 0, r
+        assert r["frames"] == r["published"] and r["missing"] == 0 and r["repeated"] == 0, r
         assert r["published"] >= N_FRAMES - 1, r  # every frame of the run (positions start at frame d)
+    for name in TELEMETRY_TOPICS:                 # batches: fewer messages than frames, every frame there
+        r = rows[f"/soul/{name}"]
+        assert r["recorded"] == -(-r["frames"] // BATCH_FRAMES), r
+    r = rows["/soul/mirror_opd"]                  # a decimated image: every IMAGE_EVERY-th frame, none missing
+    assert (r["every"], r["missing"], r["first_frame"] % IMAGE_EVERY) == (IMAGE_EVERY, 0, 0), r
+    assert r["published"] == r["recorded"] >= N_FRAMES // IMAGE_EVERY, r
     assert "/soul/loop_events" in rows and "/parameter_events" in rows and "/rosout" in rows
 
 
@@ -74,15 +82,20 @@ def test_graph_bag_same_with_rosbags_and_mcap(graph_bag) -> None:
 
     bag, _ = graph_bag
     info = open_bag(bag)
-    for name in ("modal_command", "actuator_forces", "strehl"):
+    for name in ("modal_command", "actuator_forces", "strehl", "slopes"):
         s = read_arrays(bag, f"/soul/{name}")
-        assert s.missing_frames.size == 0 and len(s) == info.topics[f"/soul/{name}"].message_count
-        decoded = {}
+        assert s.missing_frames.size == 0
+        decoded, messages = {}, 0
         for f in sorted(bag.glob("*.mcap")):
             with open(f, "rb") as fh:
                 for _, _, _, msg in make_reader(fh, decoder_factories=[DecoderFactory()]).iter_decoded_messages(
                         topics=[f"/soul/{name}"]):
-                    decoded[int(msg.layout.dim[0].label.split("=")[1])] = np.asarray(msg.data, np.float32)
+                    messages += 1     # a batch of n frames: dim[0] is (frame=<first>, n), the data n x values
+                    first, n = int(msg.layout.dim[0].label.split("=")[1]), msg.layout.dim[0].size
+                    for j, row in enumerate(np.asarray(msg.data, np.float32).reshape(n, -1)):
+                        decoded[first + j] = row
+        assert messages == info.topics[f"/soul/{name}"].message_count
+        assert (messages < len(s)) == (name != "slopes")     # telemetry comes in batches, slopes frame by frame
         assert sorted(decoded) == s.frames.tolist()
         for i, k in enumerate(s.frames):
             assert np.array_equal(decoded[int(k)], s.data[i].ravel())

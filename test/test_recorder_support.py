@@ -33,7 +33,7 @@ FAKE_LOOP = textwrap.dedent(
     from rclpy.task import Future
     from rclpy.experimental import EventsExecutor
     from std_msgs.msg import Float32MultiArray
-    from soul_ao.nodes.messages import make_array_message
+    from soul_ao.frame_messages import make_array_message
     n_frames, rate = int(sys.argv[1]), float(sys.argv[2])
     specs = {specs!r}
     rclpy.init()

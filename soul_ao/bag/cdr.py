@@ -3,7 +3,7 @@
 soul_ao's frame convention: ``layout.dim[0]`` has size 1, stride = total element count and label
 ``frame=<k>``; the following dims give the array shape with their labels (``modes``, ``actuators``,
 ...); ``data_offset`` is 0. Frame-convention messages go through the one codec of that convention,
-:mod:`soul_ao.nodes.messages` (equal to rclpy's bytes outside the alignment padding, far faster than
+:mod:`soul_ao.frame_messages` (equal to rclpy's bytes outside the alignment padding, far faster than
 generic serializers); :func:`encode_float32_multiarray` packs any layout. Other message types are
 decoded with rosbags' typestore (:func:`decode_message`).
 """
@@ -16,7 +16,7 @@ from typing import Any, NamedTuple, Sequence
 import numpy as np
 
 from soul_ao.errors import BagError, ShapeError
-from soul_ao.nodes.messages import decode_cdr, encode_cdr
+from soul_ao.frame_messages import decode_cdr, decode_frames as _decode_frames, encode_cdr
 
 CDR_LE_HEADER = b"\x00\x01\x00\x00"
 _U32 = struct.Struct("<I")
@@ -67,7 +67,7 @@ def encode_float32_multiarray(
 def encode_frame(frame: int, array: np.ndarray, labels: Sequence[str] | None = None) -> bytes:
     """Serialize ``array`` for frame ``frame`` with soul_ao's layout convention.
 
-    The codec is :func:`soul_ao.nodes.messages.encode_cdr` (one implementation of the convention);
+    The codec is :func:`soul_ao.frame_messages.encode_cdr` (one implementation of the convention);
     this adds default labels and reports layout errors as :class:`BagError`.
 
     Raises:
@@ -126,6 +126,20 @@ def decode_frame(buf: bytes | memoryview) -> Frame:
     """
     try:
         frame, array, labels = decode_cdr(buf)
+    except ShapeError as err:
+        raise BagError(str(err)) from err
+    return Frame(frame, array, labels)
+
+
+def decode_frames(buf: bytes | memoryview) -> Frame:
+    """Decode a frame-convention Float32MultiArray holding one frame or a telemetry batch into (first
+    frame, float32 array with a leading frame axis ``(n_frames, *shape)``, labels after the frame axis).
+
+    Raises:
+        BagError: the bytes are truncated or the layout breaks the convention.
+    """
+    try:
+        frame, array, labels = _decode_frames(buf)
     except ShapeError as err:
         raise BagError(str(err)) from err
     return Frame(frame, array, labels)

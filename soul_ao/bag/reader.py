@@ -14,7 +14,7 @@ from typing import Iterator
 
 import numpy as np
 
-from soul_ao.bag.cdr import decode_frame
+from soul_ao.bag.cdr import decode_frames
 from soul_ao.errors import BagError
 
 
@@ -143,6 +143,9 @@ def iter_raw(path: str | os.PathLike[str], topics: list[str] | None = None) -> I
 def read_arrays(path: str | os.PathLike[str], topic: str) -> FrameSeries:
     """Read a Float32MultiArray topic with soul_ao's frame convention into a :class:`FrameSeries`.
 
+    Per-frame messages and telemetry batches (several consecutive frames in one message) read alike:
+    a batch is expanded into its frames, each with the batch's log time.
+
     Raises:
         BagError: the bag or topic is missing, a message breaks the convention, or shapes differ.
     """
@@ -153,18 +156,20 @@ def read_arrays(path: str | os.PathLike[str], topic: str) -> FrameSeries:
     shape: tuple[int, ...] | None = None
     for _, log_time, raw in iter_raw(path, [topic]):
         try:
-            msg = decode_frame(raw)
+            msg = decode_frames(raw)
         except BagError as err:
             raise BagError(f"bag {path}, topic {topic}: {err}") from err
+        frame_shape = msg.array.shape[1:]
         if shape is None:
-            shape, labels = msg.array.shape, msg.labels
-        elif msg.array.shape != shape:
+            shape, labels = frame_shape, msg.labels
+        elif frame_shape != shape:
             raise BagError(
-                f"bag {path}, topic {topic}: frame {msg.frame} has shape {msg.array.shape}, earlier frames {shape}"
+                f"bag {path}, topic {topic}: frame {msg.frame} has shape {frame_shape}, earlier frames {shape}"
             )
-        frames.append(msg.frame)
-        times.append(log_time)
-        arrays.append(msg.array)
+        n_frames = msg.array.shape[0]
+        frames.extend(range(msg.frame, msg.frame + n_frames))
+        times.extend([log_time] * n_frames)
+        arrays.extend(msg.array)
     if not frames:
         return FrameSeries(topic, np.zeros(0, np.int64), np.zeros((0,), np.float32), np.zeros(0, np.int64), ())
     frame_arr = np.asarray(frames, dtype=np.int64)

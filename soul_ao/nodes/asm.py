@@ -1,10 +1,12 @@
 """``asm``: the adaptive secondary: commands -> limited positions, forces and the shape the WFS sees.
 
 Input ``actuator_commands`` of frame ``k`` (controller). Outputs, from :class:`soul_ao.stages.AsmStage`:
-``actuator_positions`` (actuators; nm surface), ``actuator_forces`` (actuators; N) and ``mirror_opd``
-(rows, columns; nm OPD the WFS sees) under frame ``k + d`` (the frame from which the shape is held),
-and ``asm_limits`` under frame ``k``: ``[stroke-clipped actuators, force-clipped actuators, loop
-opened (0/1)]``. At start it publishes the flat shape of frames ``0 .. d-1``.
+``actuator_positions`` (loop topic; actuators; nm surface), ``actuator_forces`` (telemetry batches of
+``telemetry.batch_frames`` frames; actuators; N) and ``mirror_opd`` (rows, columns; nm OPD the WFS
+sees; every ``mirror_opd_every`` frames) under frame ``k + d`` (the frame from which the shape is
+held), and ``asm_limits`` (loop topic: the controller waits for it in lock-step) under frame ``k``:
+``[stroke-clipped actuators, force-clipped actuators, loop opened (0/1)]``. At start it publishes
+the flat shape of frames ``0 .. d-1``.
 
 The stroke and force limits are always enforced (:func:`soul_ao.physics.asm.apply_limits`): the
 mirror never holds a shape beyond them. With ``limit_action: clip`` the command is clipped; with
@@ -16,7 +18,7 @@ receives and ignores commands older than the one it expects next.
 
 Live parameters: ``stroke_limit_nm`` (double, nm), ``force_limit_n`` (double, N), ``limit_action``
 (``clip`` | ``open_loop``), ``mirror_opd_every`` (int: publish ``mirror_opd`` every N frames, 0 =
-never; its 80x80 map is the costliest message of the loop).
+never; default ``telemetry.image_every_frames``; its 80x80 map is the largest message of the loop).
 """
 
 from __future__ import annotations
@@ -44,11 +46,13 @@ class AsmNode(LoopNode):
         self.declare_live("stroke_limit_nm", float(a.stroke_limit_nm), "actuator stroke limit [nm]")
         self.declare_live("force_limit_n", float(a.force_limit_n), "actuator force limit [N]")
         self.declare_live("limit_action", a.limit_action, "clip | open_loop, when a command exceeds a limit")
-        self.declare_live("mirror_opd_every", 1, "publish mirror_opd every N frames (0 = never)")
-        self.mirror_opd_every = 1
+        self.declare_live("mirror_opd_every", self.image_every, "publish mirror_opd every N frames (0 = never)")
+        self.mirror_opd_every = self.image_every
         self.start_parameter_callbacks()
-        for topic in ("actuator_positions", "actuator_forces", "mirror_opd", "asm_limits"):
+        for topic in ("actuator_positions", "mirror_opd", "asm_limits"):
             self.array_publisher(topic)
+        self.forces_batch = self.telemetry_publisher("actuator_forces", (self.system.asm.n_actuators,),
+                                                     ("actuators",))
         self.commands: dict[int, np.ndarray] = {}
         self.next_frame: int | None = None
         self.clipping = False
@@ -122,7 +126,7 @@ class AsmNode(LoopNode):
 
     def publish_mirror(self, mirror: MirrorFrame) -> None:
         self.publish_array("actuator_positions", mirror.frame, mirror.positions_nm, ("actuators",))
-        self.publish_array("actuator_forces", mirror.frame, mirror.forces_n, ("actuators",))
+        self.forces_batch.add(mirror.frame, mirror.forces_n)
         if self.mirror_opd_every and mirror.frame % self.mirror_opd_every == 0:
             self.publish_array("mirror_opd", mirror.frame, self.stage.opd_map_nm(mirror.positions_nm),
                                ("rows", "columns"))

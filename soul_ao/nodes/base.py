@@ -8,9 +8,20 @@ Every node is a thin adapter over one stage of :mod:`soul_ao.stages`. This modul
 - :data:`LOOP_QOS`: reliable, keep-last 100, transient-local. Transient-local makes a publisher hand
   its last 100 messages to a subscriber that matches late: frame 0 is never lost at start-up, and a
   restarted node receives the recent frames it needs to rejoin (see :mod:`soul_ao.nodes.graph`);
+- two classes of array topics (see :mod:`soul_ao.frame_messages` for the layout):
+  *loop* topics, one message per frame, for what closes the loop (turbulence, slopes, commands,
+  positions, ASM verdict): :meth:`LoopNode.array_publisher` / :meth:`LoopNode.publish_array`;
+  *telemetry* topics, which only the recorder and observers read (modal measurement and command,
+  residual modes, SR, forces), carried in batches of ``telemetry.batch_frames`` consecutive frames:
+  :meth:`LoopNode.telemetry_publisher` (:class:`TelemetryBatch`). The per-message cost of the DDS
+  stack (~0.15 ms to publish, ~0.2 ms per reader to take, nearly independent of the size) is then
+  paid once per batch. Images that no loop stage needs every frame are published every
+  ``telemetry.image_every_frames`` frames;
+- raw CDR on both ends: messages are packed and unpacked by :mod:`soul_ao.frame_messages` and
+  travel as ``bytes`` (no per-message Python message objects on the hot path);
 - :meth:`LoopNode.subscribe_array`: parses a soul_ao Float32MultiArray, refuses a wrong shape or a
   NaN with one log line naming topic and frame (the receiver keeps its previous state), and hands
-  over frame, array copy and the publish/receive timestamps;
+  over frame, array copy and the receive time;
 - live parameters validated as a whole in ``add_on_set_parameters_callback`` (the client sees the
   reason of a refusal) and applied at the next frame boundary (:meth:`LoopNode.apply_pending`), the
   frame at which they took effect being logged and published on ``loop_events``;
@@ -35,7 +46,7 @@ import numpy as np
 
 from soul_ao.config import SoulConfig, load_config
 from soul_ao.errors import NonFiniteError, ShapeError, SoulAOError
-from soul_ao.nodes.messages import make_array_message, parse_array_message
+from soul_ao.frame_messages import decode_frames, encode_cdr
 
 import rclpy
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
@@ -131,6 +142,9 @@ class LoopNode(Node):
         self.events_pub = self.create_publisher(String, EVENTS_TOPIC, EVENTS_QOS)
         self.diag_pub = self.create_publisher(String, DIAGNOSTICS_TOPIC, 10)
         self._publishers_by_topic: dict[str, Any] = {}
+        self._telemetry: list[TelemetryBatch] = []
+        self.batch_frames = self.config.telemetry.batch_frames
+        self.image_every = self.config.telemetry.image_every_frames
         self._pending: dict[str, Any] = {}
         self._internal_set = False
         self.finished = Future()
@@ -232,11 +246,31 @@ class LoopNode(Node):
         self._publishers_by_topic[topic] = pub
         return pub
 
-    def publish_array(self, topic: str, frame: int, array: np.ndarray, labels: Sequence[str]) -> None:
-        """Publish one frame; a middleware refusal (e.g. a full history on an overloaded machine) is
-        counted in the diagnostics and logged, and the node goes on with the next frame."""
+    def telemetry_publisher(self, topic: str, shape: tuple[int, ...], labels: Sequence[str]) -> "TelemetryBatch":
+        """A telemetry topic: frames of ``shape`` published in batches of ``telemetry.batch_frames``."""
+        self.array_publisher(topic)
+        batch = TelemetryBatch(self, topic, shape, labels, self.batch_frames)
+        self._telemetry.append(batch)
+        return batch
+
+    def flush_telemetry(self) -> None:
+        """Publish every partly filled telemetry batch (at the end of a run)."""
+        for batch in self._telemetry:
+            batch.flush()
+
+    def image_due(self, frame: int) -> bool:
+        """Whether an image no loop stage needs every frame is published for ``frame``."""
+        return bool(self.image_every) and frame % self.image_every == 0
+
+    def publish_array(self, topic: str, frame: int, array: np.ndarray, labels: Sequence[str], *,
+                      batch: bool = False) -> None:
+        """Publish one frame (or a batch: ``array``'s first axis is frames ``frame, frame + 1, ...``).
+
+        A middleware refusal (e.g. a full history on an overloaded machine) is counted in the
+        diagnostics and logged, and the node goes on with the next frame.
+        """
         try:
-            self._publishers_by_topic[topic].publish(make_array_message(frame, array, labels))
+            self._publishers_by_topic[topic].publish(encode_cdr(frame, array, labels, batch=batch))
         except _rclpy_impl.RCLError as err:
             self.publish_errors += 1
             if self.publish_errors == 1 or self.publish_errors % 100 == 0:
@@ -247,23 +281,26 @@ class LoopNode(Node):
                         handler: Callable[[int, np.ndarray, int], None]) -> Any:
         """Subscribe to a frame-tagged array topic; ``handler(frame, array copy, received_ns)``.
 
-        A message of the wrong shape, with a bad frame label or with NaN/inf is refused with one log
-        line naming topic and frame; the handler is not called (the node keeps its state).
+        A message of the wrong shape, with a bad frame label, holding a batch or with NaN/inf is
+        refused with one log line naming topic and frame; the handler is not called (the node keeps
+        its state). The subscription is raw: the CDR bytes are decoded by
+        :func:`soul_ao.frame_messages.decode_frames`, with no rclpy message object in between.
         (The EventsExecutor of Kilted cannot deliver rmw message info, so the per-hop latency from
         publish timestamps is measured by :class:`soul_ao.nodes.graph.LoopMonitor` instead.)
         """
         resolved = self.resolve_topic_name(topic)
 
-        def callback(msg: Float32MultiArray) -> None:
+        def callback(data: bytes) -> None:
             try:
-                frame, values = parse_array_message(msg, expected_shape=shape, topic=resolved)
+                frame, values, _ = decode_frames(data, expected_shape=shape, topic=resolved, check_finite=True,
+                                                 single=True)
             except (ShapeError, NonFiniteError) as err:
                 self.refused += 1
                 self.get_logger().error(f"message refused, state kept: {err}")
                 return
-            handler(frame, np.array(values, dtype=np.float32), time.time_ns())
+            handler(frame, values[0].copy(), time.time_ns())
 
-        return self.create_subscription(Float32MultiArray, topic, callback, LOOP_QOS)
+        return self.create_subscription(Float32MultiArray, topic, callback, LOOP_QOS, raw=True)
 
     def publish_event(self, event: str, frame: int | None, **fields: Any) -> None:
         """One JSON event on ``loop_events``: ``{"node", "event", "frame", "stamp_ns", ...}``."""
@@ -305,8 +342,9 @@ class LoopNode(Node):
         self.diag_pub.publish(event_message(payload))
 
     def finish(self) -> None:
-        """Stop spinning (max_frames reached)."""
+        """Stop spinning (max_frames reached), after publishing the last telemetry."""
         if not self.finished.done():
+            self.flush_telemetry()
             self.publish_diagnostics()
             self.get_logger().info(f"max_frames={self.max_frames} reached after frame {self.last_frame}: stopping")
             self.finished.set_result(True)
@@ -319,6 +357,35 @@ class LoopNode(Node):
             if remaining <= 0 or pub.get_subscription_count() == 0:
                 continue
             pub.wait_for_all_acked(Duration(seconds=remaining))
+
+
+class TelemetryBatch:
+    """Consecutive frames of one telemetry topic, published as one message every ``size`` frames.
+
+    A frame that does not follow the previous one (a frame skipped in real time, a rejoin) first
+    publishes the frames held so far, so that a batch always holds consecutive frames.
+    """
+
+    def __init__(self, node: LoopNode, topic: str, shape: tuple[int, ...], labels: Sequence[str], size: int) -> None:
+        self.node, self.topic, self.labels = node, topic, tuple(labels)
+        self.values = np.zeros((max(int(size), 1), *shape), dtype=np.float32)
+        self.first: int | None = None
+        self.count = 0
+
+    def add(self, frame: int, values: np.ndarray) -> None:
+        if self.count and frame != self.first + self.count:
+            self.flush()
+        if not self.count:
+            self.first = frame
+        self.values[self.count] = values
+        self.count += 1
+        if self.count == len(self.values):
+            self.flush()
+
+    def flush(self) -> None:
+        if self.count:
+            self.node.publish_array(self.topic, self.first, self.values[: self.count], self.labels, batch=True)
+            self.count = 0
 
 
 class FrameBuffer:

@@ -1,8 +1,14 @@
 """``controller``: SOUL's RTC: slopes -> B s -> per-mode leaky integrator -> M m.
 
 Input ``slopes`` of frame ``k`` (wfs_camera) and ``asm_limits`` (asm). Outputs for frame ``k``, from
-:class:`soul_ao.stages.ControllerStage`: ``modal_measurement`` (B s, nm), ``modal_command`` (m, nm)
-and ``actuator_commands`` (c = M m, nm surface; the ASM applies them from frame ``k + d``).
+:class:`soul_ao.stages.ControllerStage`: ``actuator_commands`` (loop topic: c = M m, nm surface; the
+ASM applies them from frame ``k + d``) and, in telemetry batches of ``telemetry.batch_frames``
+frames, ``modal_measurement`` (B s, nm) and ``modal_command`` (m, nm).
+
+Safety: the divergence guard (:mod:`soul_ao.physics.safety`) opens the loop when, loop closed, the
+measured residual or the commands stay beyond their limits (``safety.*``) for ``trip_frames``
+frames; the mirror is flattened (m = 0), ``loop_closed`` becomes false and a ``loop_opened`` event
+gives frame and reason. Closing the loop again (``loop_closed: true``) is the operator's decision.
 
 Pacing: ``lockstep`` processes frame ``k`` once its slopes are there *and* the ASM's ``asm_limits``
 of frame ``k - 1`` has been seen: when the ASM refused command ``k - 1`` and opened the loop
@@ -106,8 +112,9 @@ class ControllerNode(LoopNode):
         self.declare_live("profile", self.config.controller.profile, "profile name or YAML file of gain and f")
         self.declare_live("allow_unstable", False, "accept gains beyond the stability limit")
         self.start_parameter_callbacks()
-        for topic in ("modal_measurement", "modal_command", "actuator_commands"):
-            self.array_publisher(topic)
+        self.array_publisher("actuator_commands")
+        self.measurement_batch = self.telemetry_publisher("modal_measurement", (self.n_modes,), ("modes",))
+        self.command_batch = self.telemetry_publisher("modal_command", (self.n_modes,), ("modes",))
         self.slopes: dict[int, np.ndarray] = {}
         self.limits_seen = -1
         self.open_requested_at: int | None = None
@@ -175,6 +182,7 @@ class ControllerNode(LoopNode):
         if "profile" in changes:
             self.set_internal({"gain": g.tolist(), "forgetting_factor": f.tolist()})
         if "loop_closed" in changes and bool(changes["loop_closed"]) != rtc.loop_closed:
+            self.stage.guard.rearm()
             if changes["loop_closed"]:
                 rtc.close_loop()
             else:
@@ -223,9 +231,13 @@ class ControllerNode(LoopNode):
             self.publish_event("loop_opened", k, reason=f"asm limit exceeded at command frame {self.open_requested_at}")
         self.open_requested_at = None
         result = self.stage.step(k, slopes)
-        self.publish_array("modal_measurement", k, result.modal_measurement_nm, ("modes",))
-        self.publish_array("modal_command", k, result.modal_command_nm, ("modes",))
         self.publish_array("actuator_commands", k, result.commands_nm, ("actuators",))
+        if result.safety_trip is not None:
+            self.set_internal({"loop_closed": False})
+            self.get_logger().error(f"frame {k}: {result.safety_trip}; close it again with the loop_closed parameter")
+            self.publish_event("loop_opened", k, reason=result.safety_trip)
+        self.measurement_batch.add(k, result.modal_measurement_nm)
+        self.command_batch.add(k, result.modal_command_nm)
         self.frame_done(k, started)
 
 

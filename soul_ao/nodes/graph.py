@@ -259,7 +259,7 @@ class LoopMonitor:
 
     Runs its own rclpy context and executor in a background thread (the single-threaded executor,
     which, unlike Kilted's EventsExecutor, delivers each message's rmw info: publish and receive
-    timestamps). Used by ``soul-ao up`` (loop state), the tests (recorded topics) and the benchmark
+    timestamps). A telemetry batch is split into its frames, each with the batch's timestamps. Used by ``soul-ao up`` (loop state), the tests (recorded topics) and the benchmark
     (per-hop latency from the publish timestamps of one frame on successive topics).
 
     Args:
@@ -279,7 +279,7 @@ class LoopMonitor:
         from std_msgs.msg import Float32MultiArray, String
 
         from soul_ao.nodes.base import DIAGNOSTICS_TOPIC, EVENTS_QOS, EVENTS_TOPIC, LOOP_QOS
-        from soul_ao.nodes.messages import parse_array_message
+        from soul_ao.frame_messages import parse_frames
 
         self.namespace = namespace.rstrip("/")
         self.values: dict[str, dict[int, Any]] = {t: {} for t in topics}
@@ -298,15 +298,17 @@ class LoopMonitor:
         def array_callback(topic: str) -> Any:
             def callback(msg: Any, info: Any) -> None:
                 try:
-                    frame, values = parse_array_message(msg, topic=topic)
+                    first, batch = parse_frames(msg, topic=topic)
                 except SoulAOError:
                     return
+                stamp = (int(info["source_timestamp"]), int(info["received_timestamp"]))
                 with self._lock:
-                    self.stamps[topic][frame] = (int(info["source_timestamp"]), int(info["received_timestamp"]))
-                    kept = values.copy()
-                    if keep_values:
-                        self.values[topic][frame] = kept
-                    self.last[topic] = (frame, kept)
+                    for frame, values in enumerate(batch, start=first):     # a telemetry batch: each frame
+                        self.stamps[topic][frame] = stamp
+                        kept = values.copy()
+                        if keep_values:
+                            self.values[topic][frame] = kept
+                        self.last[topic] = (frame, kept)
             return callback
 
         # A deep reader queue: an observer that falls behind (a busy machine) must not lose frames.

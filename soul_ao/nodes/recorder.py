@@ -12,8 +12,10 @@ also a ROS parameter of the same name (``output``, ``include``, ``exclude``, ``m
   hidden topics (a name part starting with ``_``) are skipped.
 - Subscriptions are raw: the CDR bytes received are written as they are, never re-encoded. log
   time is the DDS receive time, publish time the source timestamp (rmw message info). The recorder
-  takes messages in its own wait-set loop, draining every ready subscription per wake-up: rclpy's
-  EventsExecutor cannot deliver message info in Kilted, and the SingleThreadedExecutor is too slow.
+  takes messages in its own wait-set loop, draining every ready subscription per wake-up (one
+  wake-up of the DDS stack for all of them): rclpy's EventsExecutor cannot deliver message info in
+  Kilted, and the SingleThreadedExecutor is too slow. What one wake-up took is written in receive
+  order (log time), so a tool that streams the file in order never sees time run backwards.
 - QoS: keep-last ``qos_depth`` (default 10,000, 10 s at 1 kHz), reliable unless every publisher is
   best-effort, transient-local when every publisher is (so a late recorder still gets the loop
   topics' last frames). The publishers' offered QoS are stored in the channel metadata.
@@ -46,7 +48,7 @@ import yaml
 from soul_ao.bag import schemas
 from soul_ao.bag.writer import BagWriter, qos_profile
 from soul_ao.errors import BagError, SoulAOError
-from soul_ao.nodes.messages import FrameTracker
+from soul_ao.frame_messages import FrameTracker
 
 SYSTEM_TOPICS = ("/rosout", "/parameter_events")
 DEFAULT_QOS_DEPTH = 10_000
@@ -58,10 +60,12 @@ def default_output() -> str:
     return str(Path("bags") / f"soul_{datetime.now().strftime('%Y%m%d_%H%M%S')}")
 
 
-def frame_of_cdr(data: bytes) -> int | None:
-    """Frame index of a soul_ao Float32MultiArray from its CDR bytes (label of dim[0]), or None.
+def frames_of_cdr(data: bytes) -> tuple[int, int] | None:
+    """(first frame, frame count) of a soul_ao Float32MultiArray from its CDR bytes, or None.
 
-    Cheap: reads the first label only (offset 12, after header, dim count and string length).
+    Cheap: reads the first dimension only (its label from offset 12, after header, dim count and
+    string length; then its size, after the label's alignment padding). A telemetry batch holds
+    ``count`` frames, a loop topic's message one.
     """
     if len(data) < 16 or data[:2] != b"\x00\x01" or data[4:8] == b"\x00\x00\x00\x00":
         return None
@@ -69,8 +73,11 @@ def frame_of_cdr(data: bytes) -> int | None:
     label = data[12 : 12 + n - 1]
     if not label.startswith(b"frame="):
         return None
+    size_at = 12 + n + (-n % 4)
+    if len(data) < size_at + 4:
+        return None
     try:
-        return int(label[6:])
+        return int(label[6:]), int.from_bytes(data[size_at : size_at + 4], "little")
     except ValueError:
         return None
 
@@ -81,19 +88,23 @@ class TopicStats:
 
     name: str
     type_name: str
-    recorded: int = 0
+    recorded: int = 0           #: messages
+    frames: int = 0             #: frames in them (a telemetry batch holds several)
     bytes: int = 0
     tracker: FrameTracker | None = None
 
     def row(self) -> dict[str, Any]:
-        """One report row: recorded, published (frame index), missing, repeated."""
+        """One report row: messages recorded and, for frame topics, frames recorded, frames published
+        (from the frame index: every ``every``-th frame from first to last), missing, repeated."""
         out: dict[str, Any] = {"topic": self.name, "type": self.type_name, "recorded": self.recorded, "bytes": self.bytes}
         t = self.tracker
         if t is not None and t.first_frame is not None and t.last_frame is not None:
             out.update(
                 first_frame=t.first_frame,
                 last_frame=t.last_frame,
-                published=t.last_frame - t.first_frame + 1,
+                every=t.step or 1,
+                frames=self.frames,
+                published=(t.last_frame - t.first_frame) // (t.step or 1) + 1,
                 missing=t.missing,
                 repeated=t.repeated,
                 out_of_order=t.out_of_order,
@@ -120,12 +131,13 @@ class RecorderOptions:
 
 def format_report(rows: Sequence[dict[str, Any]]) -> str:
     """A plain-text table of the per-topic report."""
-    table = [("topic", "recorded", "published", "missing", "repeated", "type")]
+    table = [("topic", "recorded", "frames", "published", "missing", "repeated", "type")]
     for r in rows:
         table.append(
             (
                 r["topic"],
                 str(r["recorded"]),
+                str(r.get("frames", "n/a")),
                 str(r.get("published", "n/a")),
                 str(r.get("missing", "n/a")),
                 str(r.get("repeated", "n/a")),
@@ -266,7 +278,7 @@ class Recorder:
                                   definition=definition)
             stats = TopicStats(topic, schemas.normalize_type(type_name))
             if stats.type_name == schemas.FLOAT32_MULTI_ARRAY:
-                stats.tracker = FrameTracker(topic)
+                stats.tracker = FrameTracker(topic, infer_step=True)
             self.stats[topic] = stats
             self.subscriptions[topic] = self.node.create_subscription(cls, topic, lambda _msg: None, qos, raw=True)
             self.log.info(f"recording {topic} ({type_name})")
@@ -286,28 +298,34 @@ class Recorder:
         ws = _rclpy.WaitSet(len(self.subscriptions), 0, 0, 0, 0, 0, self.node.context.handle)
         return ws
 
-    def _take(self, topic: str, sub: Any) -> int:
-        """Write every message waiting on ``sub``; return how many."""
+    def _take(self, topic: str, sub: Any, taken: list[tuple[int, str, bytes, int, int]]) -> None:
+        """Append every message waiting on ``sub`` to ``taken`` as (log ns, topic, data, publish ns, seq)."""
         stats = self.stats[topic]
-        write = self.writer.write
-        n = 0
         with sub.handle:
             while True:
-                taken = sub.handle.take_message(sub.msg_type, True)
-                if taken is None:
-                    return n
-                data, info = taken
+                message = sub.handle.take_message(sub.msg_type, True)
+                if message is None:
+                    return
+                data, info = message
                 log_ns = info.get("received_timestamp") or time.time_ns()
                 pub_ns = info.get("source_timestamp") or log_ns
                 seq = int(info.get("publication_sequence_number") or 0) & 0xFFFFFFFF
-                write(topic, data, log_ns, pub_ns, seq)
+                taken.append((log_ns, topic, data, pub_ns, seq))
                 stats.recorded += 1
                 stats.bytes += len(data)
                 if stats.tracker is not None:
-                    frame = frame_of_cdr(data)
-                    if frame is not None:
-                        stats.tracker.observe(frame)
-                n += 1
+                    frames = frames_of_cdr(data)
+                    if frames is not None:
+                        stats.frames += frames[1]
+                        for frame in range(frames[0], frames[0] + frames[1]):
+                            stats.tracker.observe(frame)
+
+    def _write(self, taken: list[tuple[int, str, bytes, int, int]]) -> None:
+        """Write what was taken, in receive order."""
+        taken.sort(key=lambda m: m[0])
+        write = self.writer.write
+        for log_ns, topic, data, pub_ns, seq in taken:
+            write(topic, data, log_ns, pub_ns, seq)
 
     def spin(self) -> None:
         """Discover and record until :meth:`stop`, ``stop_after`` or a write error (re-raised)."""
@@ -335,14 +353,18 @@ class Recorder:
                 by_pointer[sub.handle.pointer] = (topic, sub)
             with self.node.context.handle:
                 ws.wait(50_000_000)  # 50 ms: signals and discovery are served at least this often
+            taken: list[tuple[int, str, bytes, int, int]] = []
             for pointer in ws.get_ready_entities("subscription"):
                 topic, sub = by_pointer[pointer]
-                self._take(topic, sub)
+                self._take(topic, sub, taken)
+            self._write(taken)
 
     def drain(self) -> None:
         """Write what is still queued (after stop, before closing the bag)."""
+        taken: list[tuple[int, str, bytes, int, int]] = []
         for topic, sub in self.subscriptions.items():
-            self._take(topic, sub)
+            self._take(topic, sub, taken)
+        self._write(taken)
 
     # -- report ------------------------------------------------------------------------------------
     def report_rows(self) -> list[dict[str, Any]]:

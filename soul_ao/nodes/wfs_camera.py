@@ -2,9 +2,10 @@
 
 Inputs: ``turbulence_opd`` and ``turbulence_modes`` of frame ``k`` (turbulence_source) and
 ``actuator_positions`` of frame ``k`` (asm: the shape held during frame ``k``, the command of frame
-``k - d``). Outputs for frame ``k``, from :class:`soul_ao.stages.WfsStage`: ``slopes``,
-``residual_modes`` (true residual, nm), ``strehl`` ([Marechal SR at the science band, residual rms
-nm]) and, for the pyramid model, ``wfs_frame`` (rows, columns; photo-electrons).
+``k - d``). Outputs for frame ``k``, from :class:`soul_ao.stages.WfsStage`: ``slopes`` (loop topic,
+every frame); telemetry in batches of ``telemetry.batch_frames`` frames: ``residual_modes`` (true
+residual, nm), ``strehl`` ([Marechal SR at the science band, residual rms nm]); and, for the
+pyramid model, ``wfs_frame`` (rows, columns; photo-electrons) every ``telemetry.image_every_frames``.
 
 Pacing: ``lockstep`` measures frame ``k`` once all three inputs of frame ``k`` are there (buffered
 by frame), in frame order; ``realtime`` measures each turbulence frame on arrival against the newest
@@ -49,8 +50,9 @@ class WfsCameraNode(LoopNode):
         self.start_parameter_callbacks()
         n = self.system.pupil.n_pixels
         n_modes = self.system.basis.n_modes
-        for topic in ("slopes", "residual_modes", "strehl"):
-            self.array_publisher(topic)
+        self.array_publisher("slopes")
+        self.residual_batch = self.telemetry_publisher("residual_modes", (n_modes,), ("modes",))
+        self.strehl_batch = self.telemetry_publisher("strehl", (2,), ("values",))
         self.pyramid = self.config.wfs.model == "pyramid"
         if self.pyramid:
             self.array_publisher("wfs_frame")
@@ -149,11 +151,11 @@ class WfsCameraNode(LoopNode):
         self.buffer.drop_before(k + 1, ("opd", "modes"))
         self.stamps.pop(k, None)
         result = self.stage.measure(turbulence, positions)
-        if result.detector_frame is not None:
-            self.publish_array("wfs_frame", k, result.detector_frame, ("rows", "columns"))
         self.publish_array("slopes", k, result.slopes, ("slopes",))
-        self.publish_array("residual_modes", k, result.residual_modes_nm, ("modes",))
-        self.publish_array("strehl", k, np.array([result.strehl, result.residual_rms_nm]), ("values",))
+        if result.detector_frame is not None and self.image_due(k):
+            self.publish_array("wfs_frame", k, result.detector_frame, ("rows", "columns"))
+        self.residual_batch.add(k, result.residual_modes_nm)
+        self.strehl_batch.add(k, (result.strehl, result.residual_rms_nm))
         self.frame_done(k, started)
 
 

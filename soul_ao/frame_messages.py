@@ -3,15 +3,20 @@
 Every message on a soul_ao topic is a ``std_msgs/msg/Float32MultiArray`` laid out as:
 
 - ``layout.dim[0]``: ``label = "frame=<k>"`` (k the loop frame, a non-negative integer),
-  ``size = 1``, ``stride`` = total number of elements;
+  ``size = n``, ``stride`` = total number of elements: the message holds the ``n`` consecutive
+  frames ``k .. k + n - 1``. A loop (hot-path) topic carries one frame per message (``n = 1``);
+  a telemetry topic carries batches (``n`` up to ``telemetry.batch_frames``) so that the per-message
+  cost of the middleware is paid once per batch, not once per frame;
 - ``layout.dim[1:]``: the array's shape, one dimension per axis, labelled by what it counts
   (``rows``/``columns`` of a camera frame, ``modes``, ``actuators``, ``slopes``, ``pixels``), with
   the standard strides (``stride[i]`` = product of the sizes from ``i`` on);
 - ``layout.data_offset = 0``, ``data`` = the float32 values in row-major (C) order.
 
-A standard consumer (``ros2 topic echo``, plotjuggler, rosbags) sees a valid (1, *shape) array; a
-soul_ao consumer reads the frame number from the first label and can tell a missing, repeated or
-out-of-order frame (:class:`FrameTracker`).
+A standard consumer (``ros2 topic echo``, plotjuggler, rosbags) sees a valid (n, *shape) array; a
+soul_ao consumer reads the first frame number from the first label and can tell a missing, repeated
+or out-of-order frame (:class:`FrameTracker`). :func:`parse_array_message` / :func:`decode_cdr` read
+one frame and refuse a batch; :func:`parse_frames` / :func:`decode_frames` read either, always with a
+leading frame axis.
 
 :func:`encode_cdr` / :func:`decode_cdr` pack and unpack the same message as CDR bytes without rclpy
 (what a raw subscription delivers and what a bag stores). The bytes equal rclpy's serialization
@@ -23,6 +28,7 @@ from __future__ import annotations
 
 import array as _array
 import enum
+import math
 import re
 import struct
 from collections.abc import Sequence
@@ -106,8 +112,22 @@ def frame_label(frame: int) -> str:
     return f"{FRAME_LABEL_PREFIX}{_check_frame(frame)}"
 
 
+def _frame_layout(frame: Any, values: np.ndarray, labels: Sequence[str], batch: bool) -> list[tuple[str, int, int]]:
+    """``(label, size, stride)`` of every layout dimension, the frame dimension first."""
+    frame = _check_frame(frame)
+    if batch:
+        if values.ndim < 1 or values.shape[0] < 1:
+            raise ShapeError(f"a batch needs a leading frame axis of at least one frame, got shape {values.shape}")
+        n_frames, shape = int(values.shape[0]), values.shape[1:]
+    else:
+        n_frames, shape = 1, values.shape
+    labels = _check_labels(labels, len(shape))
+    strides = _strides(shape)
+    return [(f"{FRAME_LABEL_PREFIX}{frame}", n_frames, n_frames * strides[0]), *zip(labels, shape, strides[1:])]
+
+
 def make_array_message(
-    frame: int, array: np.ndarray, labels: Sequence[str], *, check_finite: bool = True
+    frame: int, array: np.ndarray, labels: Sequence[str], *, check_finite: bool = True, batch: bool = False
 ) -> Float32MultiArray:
     """A Float32MultiArray for loop frame ``frame`` holding ``array`` (any shape), axes ``labels``.
 
@@ -117,23 +137,18 @@ def make_array_message(
     Args:
         frame: loop frame number, >= 0.
         array: values (cast to float32, row-major).
-        labels: one label per axis of ``array`` (``("rows", "columns")``, ``("modes",)``).
+        labels: one label per axis of one frame (``("rows", "columns")``, ``("modes",)``).
         check_finite: refuse NaN/inf (default), so a bad value never leaves its producer.
+        batch: ``array``'s first axis is frames ``frame, frame + 1, ...`` (a telemetry batch).
 
     Raises:
         ShapeError: bad frame number or labels. NonFiniteError: NaN or inf in ``array``.
     """
     if _Float32MultiArray is None:
         raise ImportError("std_msgs is not importable: install the ROS 2 wheels (requirements-ros.txt)")
-    frame = _check_frame(frame)
     values = _as_float32(array, check_finite=check_finite)
-    labels = _check_labels(labels, values.ndim)
-    strides = _strides(values.shape)
-    dims = [_MultiArrayDimension(label=f"{FRAME_LABEL_PREFIX}{frame}", size=1, stride=strides[0])]
-    dims.extend(
-        _MultiArrayDimension(label=label, size=size, stride=stride)
-        for label, size, stride in zip(labels, values.shape, strides[1:])
-    )
+    dims = [_MultiArrayDimension(label=label, size=size, stride=stride)
+            for label, size, stride in _frame_layout(frame, values, labels, batch)]
     msg = _Float32MultiArray()
     msg.layout.dim = dims
     msg.layout.data_offset = 0
@@ -151,8 +166,9 @@ def _check_layout(
     topic: str,
     expected_shape: tuple[int, ...] | None,
     expected_labels: Sequence[str] | None,
-) -> tuple[int, tuple[int, ...]]:
-    """Validate a decoded layout against the convention; return (frame, shape) or raise ShapeError."""
+) -> tuple[int, int, tuple[int, ...]]:
+    """Validate a decoded layout against the convention; return (first frame, frame count, shape of one
+    frame) or raise ShapeError."""
     if not labels:
         raise ShapeError(f"{_where(topic)}: empty layout, no frame dimension")
     match = _FRAME_LABEL.match(labels[0])
@@ -160,22 +176,31 @@ def _check_layout(
         raise ShapeError(f"{_where(topic)}: layout.dim[0] label {labels[0]!r} is not 'frame=<k>'")
     frame = int(match.group(1))
     where = _where(topic, frame)
-    if sizes[0] != 1:
-        raise ShapeError(f"{where}: frame dimension has size {sizes[0]}, expected 1")
+    n_frames = int(sizes[0])
+    if n_frames < 1:
+        raise ShapeError(f"{where}: frame dimension has size {n_frames}, expected at least 1")
     shape = tuple(int(s) for s in sizes[1:])
     if data_offset != 0:
         raise ShapeError(f"{where}: layout.data_offset is {data_offset}, expected 0")
-    total = int(np.prod(shape, dtype=np.int64)) if shape else 1
+    total = n_frames * (int(np.prod(shape, dtype=np.int64)) if shape else 1)
     if total != n_data:
-        raise ShapeError(f"{where}: layout shape {shape} holds {total} values but data has {n_data}")
+        raise ShapeError(f"{where}: layout {n_frames} x {shape} holds {total} values but data has {n_data}")
     expected_strides = _strides(shape)
+    expected_strides[0] *= n_frames
     if list(strides) != expected_strides:
         raise ShapeError(f"{where}: layout strides {list(strides)} are not row-major {expected_strides}")
     if expected_shape is not None and shape != tuple(expected_shape):
         raise ShapeError(f"{where}: expected shape {tuple(expected_shape)}, got {shape}")
     if expected_labels is not None and tuple(labels[1:]) != tuple(expected_labels):
         raise ShapeError(f"{where}: expected labels {tuple(expected_labels)}, got {tuple(labels[1:])}")
-    return frame, shape
+    return frame, n_frames, shape
+
+
+def _single(frame: int, n_frames: int, topic: str) -> None:
+    """ShapeError when a message expected to hold one frame holds a batch."""
+    if n_frames != 1:
+        raise ShapeError(f"{_where(topic, frame)}: a batch of {n_frames} frames where one frame was expected "
+                         "(read batches with parse_frames / decode_frames)")
 
 
 def _check_finite(values: np.ndarray, where: str) -> None:
@@ -193,7 +218,26 @@ def parse_array_message(
     expected_labels: Sequence[str] | None = None,
     topic: str = "",
 ) -> tuple[int, np.ndarray]:
-    """Frame number and float32 array (shaped by the layout) of a soul_ao Float32MultiArray.
+    """Frame number and float32 array (shaped by the layout) of a one-frame soul_ao Float32MultiArray.
+
+    The array is a view on ``msg.data`` (no copy): copy it to keep it past the message's life.
+    Same arguments and errors as :func:`parse_frames`; a batch of several frames is a ShapeError.
+    """
+    frame, values = parse_frames(msg, expected_shape=expected_shape, expected_labels=expected_labels, topic=topic,
+                                 single=True)
+    return frame, values[0]
+
+
+def parse_frames(
+    msg: Any,
+    *,
+    expected_shape: tuple[int, ...] | None = None,
+    expected_labels: Sequence[str] | None = None,
+    topic: str = "",
+    single: bool = False,
+) -> tuple[int, np.ndarray]:
+    """First frame number and float32 array ``(n_frames, *shape)`` of a soul_ao Float32MultiArray
+    (one frame or a batch).
 
     The array is a view on ``msg.data`` (no copy): copy it to keep it past the message's life.
 
@@ -202,6 +246,7 @@ def parse_array_message(
         expected_shape: required shape of the array (without the frame dimension), or None.
         expected_labels: required axis labels, or None.
         topic: topic name used in error messages.
+        single: refuse a batch of more than one frame.
 
     Raises:
         ShapeError: missing/bad frame label, wrong size, shape, strides or labels.
@@ -216,7 +261,7 @@ def parse_array_message(
         values = np.frombuffer(data, dtype=np.float32)
     except (TypeError, ValueError):  # a list or another sequence: slow, but correct
         values = np.asarray(data, dtype=np.float32)
-    frame, shape = _check_layout(
+    frame, n_frames, shape = _check_layout(
         labels,
         sizes,
         strides,
@@ -226,7 +271,9 @@ def parse_array_message(
         expected_shape=expected_shape,
         expected_labels=expected_labels,
     )
-    values = values.reshape(shape)
+    if single:
+        _single(frame, n_frames, topic)
+    values = values.reshape((n_frames, *shape))
     _check_finite(values, _where(topic, frame))
     return frame, values
 
@@ -236,8 +283,9 @@ def _pad4(n: int) -> int:
     return -n % 4
 
 
-def encode_cdr(frame: int, array: np.ndarray, labels: Sequence[str], *, check_finite: bool = True) -> bytes:
-    """CDR (little-endian) serialization of :func:`make_array_message` ``(frame, array, labels)``.
+def encode_cdr(frame: int, array: np.ndarray, labels: Sequence[str], *, check_finite: bool = True,
+               batch: bool = False) -> bytes:
+    """CDR (little-endian) serialization of :func:`make_array_message` ``(frame, array, labels, batch=...)``.
 
     Layout: encapsulation ``00 01 00 00``; uint32 number of dims; per dim a CDR string (uint32
     length including the NUL, the bytes, NUL, zero padding to 4) then uint32 size, uint32 stride;
@@ -247,13 +295,10 @@ def encode_cdr(frame: int, array: np.ndarray, labels: Sequence[str], *, check_fi
     Raises:
         ShapeError: bad frame number or labels. NonFiniteError: NaN or inf in ``array``.
     """
-    frame = _check_frame(frame)
     values = _as_float32(array, check_finite=check_finite)
-    labels = _check_labels(labels, values.ndim)
-    strides = _strides(values.shape)
-    sizes = (1, *values.shape)
-    parts = [CDR_LE_HEADER, struct.pack("<I", len(sizes))]
-    for label, size, stride in zip((f"{FRAME_LABEL_PREFIX}{frame}", *labels), sizes, strides):
+    dims = _frame_layout(frame, values, labels, batch)
+    parts = [CDR_LE_HEADER, struct.pack("<I", len(dims))]
+    for label, size, stride in dims:
         raw = label.encode("utf-8") + b"\x00"
         parts.append(struct.pack("<I", len(raw)))
         parts.append(raw + b"\x00" * _pad4(len(raw)))
@@ -266,7 +311,20 @@ def encode_cdr(frame: int, array: np.ndarray, labels: Sequence[str], *, check_fi
 def decode_cdr(
     data: bytes | bytearray | memoryview, *, topic: str = "", check_finite: bool = False
 ) -> tuple[int, np.ndarray, tuple[str, ...]]:
-    """Frame, array and axis labels from the CDR bytes of a soul_ao Float32MultiArray.
+    """Frame, array and axis labels from the CDR bytes of a one-frame soul_ao Float32MultiArray.
+
+    Same arguments and errors as :func:`decode_frames`; a batch of several frames is a ShapeError.
+    """
+    frame, values, labels = decode_frames(data, topic=topic, check_finite=check_finite, single=True)
+    return frame, values[0], labels
+
+
+def decode_frames(
+    data: bytes | bytearray | memoryview, *, topic: str = "", check_finite: bool = False,
+    expected_shape: tuple[int, ...] | None = None, single: bool = False,
+) -> tuple[int, np.ndarray, tuple[str, ...]]:
+    """First frame, array ``(n_frames, *shape)`` and axis labels (after the frame axis) from the CDR
+    bytes of a soul_ao Float32MultiArray (one frame or a batch).
 
     Accepts little- and big-endian CDR (as rclpy or a bag delivers it). The array is a read-only
     float32 view on ``data`` when the bytes are little-endian.
@@ -275,6 +333,8 @@ def decode_cdr(
         data: serialized message, encapsulation header included.
         topic: topic name used in error messages.
         check_finite: also refuse NaN/inf (off by default: a recorder keeps what was sent).
+        expected_shape: required shape of one frame, or None.
+        single: refuse a batch of more than one frame.
 
     Raises:
         ShapeError: truncated or malformed bytes, or a layout that breaks the convention.
@@ -318,13 +378,15 @@ def decode_cdr(
     n_data = read_u32()
     if pos + 4 * n_data > len(body):
         raise ShapeError(f"{_where(topic)}: CDR holds fewer than the {n_data} floats it announces")
-    frame, shape = _check_layout(
-        labels, sizes, strides, data_offset, n_data, topic=topic, expected_shape=None, expected_labels=None
+    frame, n_frames, shape = _check_layout(
+        labels, sizes, strides, data_offset, n_data, topic=topic, expected_shape=expected_shape, expected_labels=None
     )
+    if single:
+        _single(frame, n_frames, topic)
     values = np.frombuffer(body, dtype=order + "f4", count=n_data, offset=pos)
     if order == ">":
         values = values.astype(np.float32)
-    values = values.reshape(shape)
+    values = values.reshape((n_frames, *shape))
     if check_finite:
         _check_finite(values, _where(topic, frame))
     return frame, values, tuple(labels[1:])
@@ -355,11 +417,16 @@ class FrameTracker:
     ``missing`` is the number of frames skipped and not (yet) received; a skipped frame that arrives
     later counts as ``out_of_order`` and leaves ``missing``. Gaps are remembered for the last
     ``window`` frames only; an older frame than that is counted as repeated.
+
+    A topic published every ``N`` frames (the decimated images) is followed in steps of ``N``: with
+    ``infer_step`` the step is the distance between the first two frames seen, and shrinks to the
+    greatest common divisor of the distances when a frame falls between two steps.
     """
 
-    def __init__(self, topic: str = "", *, window: int = 100_000) -> None:
+    def __init__(self, topic: str = "", *, window: int = 100_000, infer_step: bool = False) -> None:
         self.topic = topic
         self.window = int(window)
+        self.infer_step = infer_step
         self.reset()
 
     def reset(self) -> None:
@@ -370,6 +437,7 @@ class FrameTracker:
         self.missing = 0
         self.repeated = 0
         self.out_of_order = 0
+        self.step = None if self.infer_step else 1  #: frames between two published frames
         self._gaps: set[int] = set()
 
     def observe(self, frame: int) -> FrameStatus:
@@ -379,12 +447,14 @@ class FrameTracker:
         if self.last_frame is None:
             self.first_frame = self.last_frame = frame
             return FrameStatus.FIRST
-        if frame == self.last_frame + 1:
+        if frame > self.last_frame:
+            self.step = frame - self.last_frame if self.step is None else math.gcd(self.step, frame - self.last_frame)
+        if frame == self.last_frame + self.step:
             self.last_frame = frame
             self._forget_old()
             return FrameStatus.IN_ORDER
         if frame > self.last_frame:
-            skipped = range(self.last_frame + 1, frame)
+            skipped = range(self.last_frame + self.step, frame, self.step)
             self.missing += len(skipped)
             self._gaps.update(skipped[-self.window :])
             self.last_frame = frame
