@@ -199,14 +199,18 @@ class LoopGraph:
     def running(self) -> list[str]:
         return [n.name for n in self.nodes if n.process is not None and n.returncode() is None]
 
-    def wait(self, timeout_s: float) -> bool:
-        """Wait until every node has exited (max_frames runs); True if they all did in time."""
+    def wait(self, timeout_s: float, nodes: Sequence[str] | None = None) -> bool:
+        """Wait until every node (or every one of ``nodes``, e.g. ``LOOP_NODES``: the recorder runs until
+        stopped) has exited (max_frames runs); True if they all did in time."""
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
-            if not self.running():
+            if not self._running(nodes):
                 return True
             time.sleep(0.05)
-        return not self.running()
+        return not self._running(nodes)
+
+    def _running(self, nodes: Sequence[str] | None) -> list[str]:
+        return [n for n in self.running() if nodes is None or n in nodes]
 
     def log(self, name: str) -> str:
         node = self.node(name)

@@ -13,7 +13,7 @@ also a ROS parameter of the same name (``output``, ``include``, ``exclude``, ``m
 - Subscriptions are raw: the CDR bytes received are written as they are, never re-encoded. log
   time is the DDS receive time, publish time the source timestamp (rmw message info). The recorder
   takes messages in its own wait-set loop, draining every ready subscription per wake-up (one
-  wake-up of the DDS stack for all of them): rclpy's EventsExecutor cannot deliver message info in
+  wake-up of the DDS stack for all of them), at most once every 5 ms: rclpy's EventsExecutor cannot deliver message info in
   Kilted, and the SingleThreadedExecutor is too slow. What one wake-up took is written in receive
   order (log time), so a tool that streams the file in order never sees time run backwards.
 - QoS: keep-last ``qos_depth`` (default 10,000, 10 s at 1 kHz), reliable unless every publisher is
@@ -51,6 +51,10 @@ from soul_ao.errors import BagError, SoulAOError
 from soul_ao.frame_messages import FrameTracker
 
 SYSTEM_TOPICS = ("/rosout", "/parameter_events")
+#: Shortest time between two take rounds [s]: messages arriving meanwhile wait in the readers' queues
+#: (qos_depth deep) and are all taken in the next round, so the recorder pays one wake-up per round,
+#: not one per message (their log time is the DDS receive time, not the take time).
+TAKE_PERIOD_S = 0.005
 DEFAULT_QOS_DEPTH = 10_000
 REPORT_KEY = "soul_ao.recorder.report"
 
@@ -351,6 +355,7 @@ class Recorder:
             for topic, sub in self.subscriptions.items():
                 ws.add_subscription(sub.handle)
                 by_pointer[sub.handle.pointer] = (topic, sub)
+            round_start = time.monotonic()
             with self.node.context.handle:
                 ws.wait(50_000_000)  # 50 ms: signals and discovery are served at least this often
             taken: list[tuple[int, str, bytes, int, int]] = []
@@ -358,6 +363,9 @@ class Recorder:
                 topic, sub = by_pointer[pointer]
                 self._take(topic, sub, taken)
             self._write(taken)
+            rest = TAKE_PERIOD_S - (time.monotonic() - round_start)
+            if rest > 0 and not self._stop:
+                time.sleep(rest)
 
     def drain(self) -> None:
         """Write what is still queued (after stop, before closing the bag)."""

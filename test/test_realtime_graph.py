@@ -1,0 +1,129 @@
+"""Real time and telemetry batches with real processes (small system, fast WFS model).
+
+- Inside capacity (a rate well below what this machine's in-process loop does, measured first), the
+  real-time graph keeps the loop closed, counts its misses, and gives the lock-step run's SR.
+- Far above capacity, the overload is visible in the nodes' ``missed``/``late`` counters and the
+  loop is never left diverging: either it stays bounded or the RTC's guard opens it, with an event.
+- A bag whose telemetry came in batches analyses to the same per-mode variances, PSDs, forces and
+  SR as a bag of the same lock-step run with one frame per message (same seed).
+"""
+
+from __future__ import annotations
+
+import os
+import time
+
+import numpy as np
+import pytest
+
+pytest.importorskip("rclpy")
+
+from soul_ao.bag.analysis import TopicNames, summarize_bag  # noqa: E402
+from soul_ao.bag.reader import open_bag  # noqa: E402
+from soul_ao.config import load_config  # noqa: E402
+from soul_ao.loop import LockstepLoop  # noqa: E402
+from soul_ao.nodes.graph import LOOP_NODES, LoopGraph, LoopMonitor  # noqa: E402
+from soul_ao.nodes.ros_env import unique_domain_id  # noqa: E402
+from soul_ao.system import SoulSystem  # noqa: E402
+
+SMALL = ("wfs.n_subapertures=20", "wfs.pupil_separation_subap=24", "wfs.detector_pixels=60",
+         "modes.n_modes=150", "controller.n_controlled=120", "wfs.model=fast")
+_offsets = iter(range(3, 1000, 11))
+#: This run's own namespace too: a graph of a concurrent run that lands in the same domain stays apart.
+NAMESPACE = f"/rt{os.getpid()}"
+
+
+def domain() -> int:
+    return unique_domain_id(next(_offsets))
+
+
+@pytest.fixture(scope="module")
+def cache_env(tmp_path_factory):
+    directory = tmp_path_factory.mktemp("realtime-calibration")
+    old = os.environ.get("SOUL_AO_CACHE")
+    os.environ["SOUL_AO_CACHE"] = str(directory)
+    SoulSystem.build(load_config(None, SMALL))
+    yield {"SOUL_AO_CACHE": str(directory)}
+    if old is None:
+        os.environ.pop("SOUL_AO_CACHE", None)
+    else:
+        os.environ["SOUL_AO_CACHE"] = old
+
+
+@pytest.fixture(scope="module")
+def in_process_fps(cache_env) -> float:
+    loop = LockstepLoop(SoulSystem.build(load_config(None, SMALL)))
+    loop.run(20)
+    return loop.run(300).frames_per_s
+
+
+def run(cache_env, n_frames: int, *, pacing: str, overrides=(), timeout_s: float = 120.0, **kw) -> dict:
+    """Run the graph for ``n_frames`` frames; the strehl telemetry per frame, events and diagnostics."""
+    d = domain()
+    with LoopMonitor(("strehl",), namespace=NAMESPACE, domain_id=d) as monitor:
+        with LoopGraph(overrides=[*SMALL, *overrides], pacing=pacing, namespace=NAMESPACE, domain_id=d,
+                       max_frames=n_frames,
+                       env=cache_env, observers=0, **kw) as graph:
+            graph.wait(timeout_s, LOOP_NODES)
+            time.sleep(1.5)                                   # the last diagnostics and telemetry
+            logs = {n.name: graph.log(n.name)[-2000:] for n in graph.nodes}
+        frames = sorted(monitor.values["strehl"])
+        return {"frames": frames, "strehl": monitor.array("strehl", frames) if frames else np.zeros((0, 2)),
+                "events": list(monitor.events), "diagnostics": dict(monitor.diagnostics), "logs": logs}
+
+
+def counters(result: dict) -> tuple[int, int]:
+    diags = result["diagnostics"].values()
+    return sum(d.get("missed", 0) for d in diags), sum(d.get("late", 0) for d in diags)
+
+
+def test_realtime_inside_capacity_stays_closed_with_the_lockstep_sr(cache_env, in_process_fps):
+    rate = min(0.25 * in_process_fps, 200.0)
+    n_frames = int(3 * rate)
+    realtime = run(cache_env, n_frames, pacing="realtime", overrides=[f"loop.frame_rate_hz={rate:.1f}"])
+    lockstep = run(cache_env, n_frames, pacing="lockstep", overrides=[f"loop.frame_rate_hz={rate:.1f}"])
+    assert not [e for e in realtime["events"] if e["event"] == "loop_opened"], realtime["events"]
+    missed, late = counters(realtime)
+    assert len(realtime["diagnostics"]) == 4, realtime["diagnostics"]
+    assert missed + late <= 0.02 * n_frames, (rate, missed, late, realtime["diagnostics"])
+    common = sorted(set(realtime["frames"]) & set(lockstep["frames"]) & set(range(n_frames // 3, n_frames)))
+    assert len(common) >= n_frames // 2, (len(realtime["frames"]), len(lockstep["frames"]))
+    sr = {name: np.mean([r["strehl"][r["frames"].index(k), 0] for k in common])
+          for name, r in (("realtime", realtime), ("lockstep", lockstep))}
+    assert sr["lockstep"] > 0.5 and abs(sr["realtime"] - sr["lockstep"]) < 0.02, sr
+
+
+def test_overload_is_counted_and_the_loop_never_left_diverging(cache_env, in_process_fps):
+    rate = 20 * in_process_fps                       # far beyond what the graph (or the loop itself) can do
+    result = run(cache_env, 100_000, pacing="realtime", overrides=[f"loop.frame_rate_hz={rate:.0f}"],
+                 timeout_s=8.0)
+    missed, late = counters(result)
+    frames = result["frames"]
+    assert frames, result["logs"]
+    assert missed + late > 0.1 * (frames[-1] + 1), (missed, late, frames[-1], result["diagnostics"])
+    opened = [e for e in result["events"] if e["event"] == "loop_opened"]
+    last_rms = result["strehl"][-50:, 1].mean()
+    limit = load_config(None, SMALL).safety.residual_limit_nm
+    # never left diverging: bounded by the open-loop turbulence, or opened by the guard with its reason
+    assert last_rms < limit or (opened and "loop diverging" in opened[0]["reason"]), (last_rms, opened)
+
+
+def test_batched_telemetry_bag_analyses_like_the_per_frame_bag(cache_env, tmp_path):
+    n_frames = 400
+    summaries, counts = {}, {}
+    for batch in (1, 50):
+        bag = tmp_path / f"batch{batch}"
+        result = run(cache_env, n_frames, pacing="lockstep", overrides=[f"telemetry.batch_frames={batch}"],
+                     with_recorder=True, node_parameters={"recorder": {"output": str(bag)}})
+        assert len(result["frames"]) == n_frames, result["logs"]
+        counts[batch] = open_bag(bag).topics[f"{NAMESPACE}/residual_modes"].message_count
+        topics = TopicNames(**{f: f"{NAMESPACE}/{getattr(TopicNames, f).rsplit('/', 1)[1]}"
+                               for f in ("residual_modes", "modal_commands", "actuator_forces", "actuator_positions",
+                                         "strehl")})
+        summaries[batch] = summarize_bag(bag, frame_rate_hz=1000.0, nperseg=64, topics=topics)
+    assert counts == {1: n_frames, 50: n_frames // 50}
+    a, b = summaries[1], summaries[50]
+    np.testing.assert_array_equal(a.frames, b.frames)
+    for name in ("residual_variance_nm2", "residual_psd", "pol_rms_nm", "strehl"):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
+    assert a.force_power == b.force_power and a.long_exposure_strehl == b.long_exposure_strehl
