@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import Any, Mapping, Sequence
 
 import yaml
-from mcap.writer import CompressionType, Writer
+from mcap.writer import CompressionType, IndexType, Writer
 
 from soul_ao.bag import schemas
 from soul_ao.errors import BagError
@@ -29,6 +29,78 @@ MESSAGE_ENCODING = "cdr"
 ROS_DISTRO = "kilted"
 DEFAULT_CHUNK_SIZE = 768 * 1024  # bytes, the C++ mcap writer's default
 INFINITE_DURATION = {"sec": 9223372036, "nsec": 854775807}  # RMW_DURATION_INFINITE
+# No attachment index: bags hold no attachments, and with it on the mcap writer adds a summary offset
+# to an empty attachment-index group, which validators (pymcap-cli doctor) count as an error.
+INDEX_TYPES = IndexType.CHUNK | IndexType.MESSAGE | IndexType.METADATA
+
+
+class McapOut:
+    """One MCAP file being written: the mcap :class:`~mcap.writer.Writer` as the project sets it up.
+
+    Every MCAP file of the project (recorded or repaired) goes through this, so each passes
+    ``pymcap-cli doctor`` with 0 errors: no attachment index (see :data:`INDEX_TYPES`), and a file
+    that ends with no message is rewritten unchunked at :meth:`finish` (the mcap writer keeps schemas
+    and channels in its open chunk, drops that chunk when it holds no message, yet lists them in the
+    summary, with an empty chunk-index group).
+
+    Args:
+        stream: a write stream with ``write``/``tell`` (and ``truncate`` for the empty case).
+        profile, library: the MCAP header fields.
+    """
+
+    def __init__(self, stream: Any, *, chunk_size: int = DEFAULT_CHUNK_SIZE, compression: str = "none",
+                 profile: str = PROFILE, library: str = "soul_ao.bag") -> None:
+        self.stream = stream
+        self._chunk_size = chunk_size
+        self._compression = CompressionType.ZSTD if compression == "zstd" else CompressionType.NONE
+        self._profile = profile
+        self._library = library
+        self._schemas: list[tuple[str, str, bytes]] = []
+        self._channels: list[tuple[str, str, int, dict[str, str]]] = []
+        self.message_count = 0
+        self.writer = self._start(chunked=True)
+
+    def _start(self, *, chunked: bool) -> Writer:
+        writer = Writer(
+            self.stream,
+            chunk_size=self._chunk_size,
+            compression=self._compression,
+            index_types=INDEX_TYPES if chunked else IndexType.METADATA,
+            use_chunking=chunked,
+        )
+        writer.start(profile=self._profile, library=self._library)
+        return writer
+
+    def register_schema(self, name: str, encoding: str, data: bytes) -> int:
+        self._schemas.append((name, encoding, data))
+        return self.writer.register_schema(name=name, encoding=encoding, data=data)
+
+    def register_channel(self, topic: str, message_encoding: str, schema_id: int, metadata: dict[str, str]) -> int:
+        self._channels.append((topic, message_encoding, schema_id, dict(metadata)))
+        return self.writer.register_channel(
+            topic=topic, message_encoding=message_encoding, schema_id=schema_id, metadata=metadata
+        )
+
+    def add_message(self, channel_id: int, log_time: int, data: bytes, publish_time: int, sequence: int = 0) -> None:
+        self.writer.add_message(
+            channel_id=channel_id, log_time=log_time, data=data, publish_time=publish_time, sequence=sequence
+        )
+        self.message_count += 1
+
+    def finish(self, metadata: Sequence[tuple[str, dict[str, str]]] = ()) -> None:
+        """Write the metadata records, the summary and the footer (the stream stays open)."""
+        if self.message_count == 0:
+            # Nothing but the header is on disk (the open chunk was never written): start over
+            # without chunks, so schemas and channels sit in the data section as the summary says.
+            self.stream.truncate()
+            self.writer = self._start(chunked=False)
+            for name, encoding, data in self._schemas:
+                self.writer.register_schema(name=name, encoding=encoding, data=data)
+            for topic, encoding, schema_id, md in self._channels:
+                self.writer.register_channel(topic=topic, message_encoding=encoding, schema_id=schema_id, metadata=md)
+        for name, record in metadata:
+            self.writer.add_metadata(name, record)
+        self.writer.finish()
 
 
 def qos_profile(
@@ -63,6 +135,14 @@ def _dump_yaml(data: Any) -> str:
     return yaml.safe_dump(data, sort_keys=False, default_flow_style=False, width=1 << 16)
 
 
+ROSBAG2_RECORD = "rosbag2"
+
+
+def rosbag2_record(info: Mapping[str, Any], ros_distro: str) -> tuple[str, dict[str, str]]:
+    """The MCAP metadata record ``rosbag2`` as rosbag2's MCAP plugin writes it: (name, key/values)."""
+    return ROSBAG2_RECORD, {"serialized_metadata": _dump_yaml(dict(info)), "ROS_DISTRO": ros_distro}
+
+
 @dataclass
 class _TopicState:
     name: str
@@ -77,7 +157,7 @@ class _TopicState:
 class _FileState:
     path: Path
     stream: _UnbufferedFile
-    writer: Writer
+    writer: McapOut
     channel_ids: dict[str, int] = field(default_factory=dict)
     schema_ids: dict[str, int] = field(default_factory=dict)
     start_ns: int | None = None
@@ -120,6 +200,12 @@ class _UnbufferedFile:
     def flush(self) -> None:
         pass
 
+    def truncate(self) -> None:
+        """Empty the file and write from its start again."""
+        os.ftruncate(self._fd, 0)
+        os.lseek(self._fd, 0, os.SEEK_SET)
+        self._pos = 0
+
     def close(self) -> None:
         if self._fd >= 0:
             fd, self._fd = self._fd, -1
@@ -128,8 +214,13 @@ class _UnbufferedFile:
 
 def _open_storage_file(path: Path) -> _UnbufferedFile:
     """Create a new storage file (a test may replace this to simulate a full disk)."""
-    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
-    return _UnbufferedFile(fd, str(path))
+    return open_unbuffered(path)
+
+
+def open_unbuffered(path: Path, *, exclusive: bool = True) -> _UnbufferedFile:
+    """Create ``path`` (it must not exist when ``exclusive``) as an :class:`_UnbufferedFile`."""
+    flags = os.O_WRONLY | os.O_CREAT | (os.O_EXCL if exclusive else os.O_TRUNC)
+    return _UnbufferedFile(os.open(path, flags, 0o644), str(path))
 
 
 class BagWriter:
@@ -317,12 +408,7 @@ class BagWriter:
         path = self.path / self._file_name(len(self._files))
         try:
             stream = _open_storage_file(path)
-            writer = Writer(
-                stream,
-                chunk_size=self.chunk_size,
-                compression=CompressionType.ZSTD if self.compression == "zstd" else CompressionType.NONE,
-            )
-            writer.start(profile=PROFILE, library="soul_ao.bag")
+            writer = McapOut(stream, chunk_size=self.chunk_size, compression=self.compression)
         except OSError as err:
             raise BagError(f"cannot write bag file {path}: {err.strerror or err}") from err
         self._file = _FileState(path=path, stream=stream, writer=writer)
@@ -373,10 +459,7 @@ class BagWriter:
         )
         self._files.append(record)
         try:
-            f.writer.add_metadata(
-                "rosbag2", {"serialized_metadata": _dump_yaml(self.metadata()), "ROS_DISTRO": self.ros_distro}
-            )
-            f.writer.finish()
+            f.writer.finish([rosbag2_record(self.metadata(), self.ros_distro)])
         except OSError as err:
             raise BagError(f"cannot finish bag file {f.path}: {err.strerror or err}") from err
         finally:
