@@ -1,11 +1,16 @@
-"""Bag writer and reader throughput (messages/s, MB/s) at 672 and 2480 floats, raw and zstd.
+"""Bag writer and reader throughput (messages/s, MB/s) at 672 and 2480 floats, raw and zstd; repair memory.
 
 Run: python bench/bench_bag.py [n_messages]. Figures are medians of 3 runs on a shared machine.
+``python bench/bench_bag.py --repair GB`` writes a bag of about GB gigabytes, damages it as a killed
+writer does (no summary, no footer, no metadata.yaml) plus 4 kB of garbage in a chunk in the middle,
+and repairs it in a child process: time, MB/s and peak RSS against a child that only imports.
 """
 
 from __future__ import annotations
 
+import os
 import statistics
+import subprocess
 import sys
 import tempfile
 import time
@@ -48,7 +53,57 @@ def bench(n_floats: int, compression: str, n: int, root: Path) -> tuple[float, f
     return n / wt, mb / wt, n / rr, n / ra, size / mb
 
 
+PEAK_RSS = """
+import resource, sys, time
+import numpy, yaml, mcap, rosbags.rosbag2  # noqa: F401
+from soul_ao.bag.repair import repair_bag
+if sys.argv[1] == 'repair':
+    t0 = time.perf_counter()
+    report = repair_bag(sys.argv[2])
+    print(f"{time.perf_counter() - t0:.3f} {report.message_count} {report.lost_bytes}", file=sys.stderr)
+    print(report, file=sys.stderr)
+print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
+"""
+
+
+def bench_repair(gigabytes: float, root: Path) -> None:
+    """Peak RSS and speed of repair_bag on a damaged bag of about ``gigabytes`` GB."""
+    bag = root / "big"
+    rng = np.random.default_rng(0)
+    arrays = [rng.normal(0, 50, 672).astype(np.float32) for _ in range(256)]
+    n = int(gigabytes * 1e9 / (len(encode_frame(0, arrays[0], ["modes"])) + 31))
+    t0 = time.perf_counter()
+    with BagWriter(bag) as w:
+        w.add_topic(TOPIC)
+        for k in range(n):
+            w.write(TOPIC, encode_frame(k, arrays[k % 256], ["modes"]), 10**18 + k * 588_000)
+    mcap_file = bag / "big_0.mcap"
+    size = mcap_file.stat().st_size
+    print(f"wrote {n:,} messages, {size / 1e6:,.0f} MB in {time.perf_counter() - t0:.1f} s")
+    os.truncate(mcap_file, size - 500_000)  # a killed writer: no summary, no footer
+    (bag / "metadata.yaml").unlink()
+    with open(mcap_file, "r+b") as f:  # and a corrupt block in the middle
+        f.seek(size // 2)
+        f.write(rng.integers(0, 256, 4096, dtype=np.uint8).tobytes())
+    env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[1]))
+    peak = {}
+    for mode in ("import", "repair"):
+        out = subprocess.run([sys.executable, "-c", PEAK_RSS, mode, str(bag)], capture_output=True, text=True,
+                             env=env, check=True)
+        peak[mode] = int(out.stdout.split()[-1]) / 1024
+        if mode == "repair":
+            seconds, kept, lost = out.stderr.split("\n")[0].split()
+            print("\n".join(out.stderr.splitlines()[1:]))
+    print(f"repair: {float(seconds):.1f} s ({size / 1e6 / float(seconds):,.0f} MB/s), {int(kept):,} of {n:,} "
+          f"messages kept, {int(lost):,} B lost; peak RSS {peak['repair']:.0f} MB "
+          f"(a child that only imports: {peak['import']:.0f} MB)")
+
+
 def main() -> None:
+    if len(sys.argv) > 2 and sys.argv[1] == "--repair":
+        with tempfile.TemporaryDirectory(dir=os.environ.get("BENCH_TMP")) as tmp:
+            bench_repair(float(sys.argv[2]), Path(tmp))
+        return
     n = int(sys.argv[1]) if len(sys.argv) > 1 else 20_000
     t0 = time.perf_counter()
     a = np.zeros(672, np.float32)

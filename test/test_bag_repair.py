@@ -1,9 +1,10 @@
-"""A writer killed with SIGKILL mid-write loses at most its last chunk; repair_bag makes the bag readable."""
+"""repair_bag: a writer killed mid-write loses at most its last chunk; a corrupt chunk is skipped and reported."""
 
 from __future__ import annotations
 
 import os
 import signal
+import struct
 import subprocess
 import sys
 import textwrap
@@ -11,10 +12,16 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import yaml
+from mcap.reader import make_reader
+from mcap.stream_reader import StreamReader, breakup_chunk
 from rosbags.rosbag2 import Reader
 
+from bag_validate import assert_doctor_clean
+from soul_ao.bag.cdr import decode_frame, encode_frame
 from soul_ao.bag.reader import read_arrays
 from soul_ao.bag.repair import repair_bag
+from soul_ao.bag.writer import BagWriter
 from soul_ao.errors import BagError
 
 REPO = Path(__file__).resolve().parents[1]
@@ -70,15 +77,13 @@ def test_sigkill_then_repair(tmp_path: Path, compression: str) -> None:
 
     with Reader(bag) as r:  # rosbags reads the repaired bag
         assert sum(c.msgcount for c in r.connections) == recovered
+    assert_doctor_clean(bag)  # and pymcap-cli doctor finds no error in it
     series = read_arrays(bag, "/soul/actuator_forces")
     assert np.array_equal(series.frames, np.arange(recovered)) and series.missing_frames.size == 0
     assert np.array_equal(series.data[:, 0], np.arange(recovered, dtype=np.float32))
 
 
 def test_repair_of_complete_bag_changes_nothing(tmp_path: Path) -> None:
-    from soul_ao.bag.cdr import encode_frame
-    from soul_ao.bag.writer import BagWriter
-
     bag = tmp_path / "fine"
     with BagWriter(bag) as w:
         w.add_topic("/soul/strehl")
@@ -98,3 +103,170 @@ def test_repair_refuses_non_mcap(tmp_path: Path) -> None:
         repair_bag(bag)
     with pytest.raises(BagError, match="does not exist"):
         repair_bag(tmp_path / "nothing")
+
+
+# -- a corrupt chunk in the middle, an unreadable record header, the recorder's report (issue 8: 11-13) --
+
+TOPICS = {"/soul/modal_measurement": 672, "/soul/strehl": 1}
+N_FRAMES = 1500
+REPORT = {"soul_ao.recorder.report": "- topic: /soul/strehl\n  messages: 1500\n"}
+
+
+def _make_bag(bag: Path, compression: str = "none") -> dict[str, int]:
+    """Two frame topics and a String topic, interleaved; returns messages written per topic."""
+    rng = np.random.default_rng(3)
+    with BagWriter(bag, chunk_size=65_536, compression=compression, custom_data=REPORT) as w:
+        for topic in TOPICS:
+            w.add_topic(topic)
+        w.add_topic("/loop_events", "std_msgs/msg/String")
+        for k in range(N_FRAMES):
+            t = 10**18 + k * 1_000_000
+            for j, (topic, n) in enumerate(TOPICS.items()):
+                w.write(topic, encode_frame(k, rng.normal(size=n).astype(np.float32), ["v"]), t + j)
+            if k % 100 == 0:
+                w.write("/loop_events", b"\x00\x01\x00\x00" + struct.pack("<I", 4) + b"abc\x00", t + 5)
+        return w.message_counts
+
+
+def _chunk_contents(mcap_file: Path, index: int) -> tuple[int, int, dict[str, list[int | None]]]:
+    """(offset, length, {topic: frames}) of chunk ``index`` of an intact file, read with mcap's reader."""
+    with open(mcap_file, "rb") as f:
+        summary = make_reader(f).get_summary()
+        ci = sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset)[index]
+        f.seek(ci.chunk_start_offset)
+        chunk = next(iter(StreamReader(f, skip_magic=True, emit_chunks=True).records))
+    held: dict[str, list[int | None]] = {}
+    for rec in breakup_chunk(chunk):
+        if hasattr(rec, "channel_id") and hasattr(rec, "data"):
+            topic = summary.channels[rec.channel_id].topic
+            frame = decode_frame(rec.data).frame if topic in TOPICS else None
+            held.setdefault(topic, []).append(frame)
+    return ci.chunk_start_offset, ci.chunk_length, held
+
+
+def _rosbags_counts(bag: Path) -> dict[str, int]:
+    with Reader(bag) as r:
+        counts: dict[str, int] = {}
+        for conn, _, _ in r.messages():
+            counts[conn.topic] = counts.get(conn.topic, 0) + 1
+        return counts
+
+
+@pytest.mark.parametrize("compression", ["none", "zstd"])
+def test_corrupt_chunk_in_the_middle_is_skipped_and_reported(tmp_path: Path, compression: str) -> None:
+    bag = tmp_path / "mid"
+    written = _make_bag(bag, compression)
+    f0 = bag / "mid_0.mcap"
+    with open(f0, "rb") as f:
+        n_chunks = len(make_reader(f).get_summary().chunk_indexes)
+    assert n_chunks >= 10
+    offset, length, held = _chunk_contents(f0, n_chunks // 2)
+    with open(f0, "r+b") as f:  # 4 kB of garbage inside the chunk's records: its length stays readable
+        f.seek(offset + min(length // 2, length - 4096 - 1))
+        f.write(np.random.default_rng(0).integers(0, 256, 4096, dtype=np.uint8).tobytes())
+    (bag / "metadata.yaml").unlink()
+
+    report = repair_bag(bag)
+    lost = {t: len(v) for t, v in held.items()}
+    assert report.messages_per_topic == {t: written[t] - lost.get(t, 0) for t in written}, str(report)
+    (fr,) = report.files
+    assert not fr.complete and len(fr.lost) == 1 and report.backups
+    block = fr.lost[0]
+    assert block.offset == offset and block.length == length and "corrupt chunk" in block.reason
+    assert block.messages_per_topic == lost
+    for topic in TOPICS:  # the frame range of the lost chunk, per topic
+        frames = [k for k in held[topic] if k is not None]
+        assert block.frames[topic] == [(min(frames), max(frames))], (topic, block.frames)
+        assert f"frames {min(frames)}..{max(frames)}" in str(report)
+    # independent readers: rosbags reads every kept message, mcap's summary agrees, doctor is clean
+    assert _rosbags_counts(bag) == report.messages_per_topic
+    assert_doctor_clean(bag)
+    series = read_arrays(bag, "/soul/strehl")
+    assert series.missing_frames.tolist() == sorted(held["/soul/strehl"])
+
+
+def test_unreadable_record_header_is_skipped_by_resync(tmp_path: Path) -> None:
+    """Garbage over a chunk's opcode and length (and a killed writer's missing tail): later chunks are found."""
+    bag = tmp_path / "hdr"
+    written = _make_bag(bag)
+    f0 = bag / "hdr_0.mcap"
+    with open(f0, "rb") as f:
+        chunks = sorted(make_reader(f).get_summary().chunk_indexes, key=lambda c: c.chunk_start_offset)
+    offset, length, held = _chunk_contents(f0, 4)
+    _, _, last_held = _chunk_contents(f0, len(chunks) - 1)
+    data = bytearray(f0.read_bytes()[: chunks[-1].chunk_start_offset + 100])  # cut inside the last chunk
+    data[offset - 20 : offset + 1000] = b"\xff" * 1020  # the tail of the previous indexes, this chunk's head
+    f0.write_bytes(bytes(data))
+    (bag / "metadata.yaml").unlink()
+
+    report = repair_bag(bag)
+    (fr,) = report.files
+    assert [b.at_end for b in fr.lost] == [False, True], str(report)
+    assert "unreadable record header" in fr.lost[0].reason
+    for topic in TOPICS:
+        frames = [k for k in held[topic] if k is not None]
+        # what the skipped region held: this chunk's frames (the resync lands on the next chunk)
+        assert fr.lost[0].frames[topic] == [(min(frames), max(frames))], str(report)
+        assert report.messages_per_topic[topic] == written[topic] - len(held[topic]) - len(last_held[topic])
+    assert _rosbags_counts(bag) == report.messages_per_topic
+    assert_doctor_clean(bag)
+
+
+def test_repair_keeps_the_recorders_report(tmp_path: Path) -> None:
+    """custom_data comes back from the rosbag2 metadata record when metadata.yaml is gone (item 13)."""
+    bag = tmp_path / "rep"
+    _make_bag(bag)
+    (bag / "metadata.yaml").unlink()
+    f0 = bag / "rep_0.mcap"
+    offset, length, _ = _chunk_contents(f0, 3)
+    with open(f0, "r+b") as f:
+        f.seek(offset + length // 2)
+        f.write(b"\x00" * 4096)
+    report = repair_bag(bag)
+    assert report.custom_data == REPORT
+    meta = yaml.safe_load((bag / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+    assert meta["custom_data"] == REPORT
+    with open(f0, "rb") as f:  # the repaired file's own rosbag2 record holds it too (mcap's reader)
+        (record,) = [m for m in make_reader(f).iter_metadata() if m.name == "rosbag2"]
+    inner = yaml.safe_load(record.metadata["serialized_metadata"])["custom_data"]
+    assert inner == REPORT
+    with Reader(bag) as r:  # rosbags reads the rebuilt metadata.yaml
+        assert r.message_count == report.message_count
+
+
+PEAK_RSS = textwrap.dedent(
+    """
+    import resource, sys
+    import numpy, yaml, mcap, rosbags.rosbag2  # noqa: F401  (what a repair imports anyway)
+    from soul_ao.bag.repair import repair_bag
+    if sys.argv[1] == 'repair':
+        print(repair_bag(sys.argv[2]).message_count, file=sys.stderr)
+    print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)  # kB on Linux
+    """
+)
+
+
+def test_repair_memory_stays_bounded(tmp_path: Path) -> None:
+    """Repair streams (item 16): a 60 MB killed bag adds far less than 60 MB to the process's peak RSS."""
+    bag = tmp_path / "big"
+    rng = np.random.default_rng(5)
+    msgs = [encode_frame(k, rng.normal(size=N_FLOATS).astype(np.float32), ["actuators"]) for k in range(64)]
+    with BagWriter(bag) as w:
+        w.add_topic("/soul/actuator_forces")
+        for k in range(22_000):
+            w.write("/soul/actuator_forces", msgs[k % 64], 10**18 + k * 1000)
+    f0 = bag / "big_0.mcap"
+    size = f0.stat().st_size
+    assert size > 55e6
+    os.truncate(f0, size - 200_000)  # as a killed writer leaves it: no summary, no footer
+    (bag / "metadata.yaml").unlink()
+    env = dict(os.environ, PYTHONPATH=str(REPO))
+    peak = {}
+    for mode in ("import", "repair"):
+        out = subprocess.run([sys.executable, "-c", PEAK_RSS, mode, str(bag)], capture_output=True, text=True,
+                             env=env, timeout=300, check=True)
+        peak[mode] = int(out.stdout.split()[-1]) * 1024
+    grown = peak["repair"] - peak["import"]
+    assert grown < 25e6, f"repair of a {size / 1e6:.0f} MB bag grew peak RSS by {grown / 1e6:.0f} MB"
+    with Reader(bag) as r:
+        assert 21_500 < r.message_count < 22_000

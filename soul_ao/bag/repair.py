@@ -1,28 +1,127 @@
-"""Repair a bag whose writer died (SIGKILL, power loss): rebuild each MCAP file and ``metadata.yaml``.
+"""Repair a damaged bag (writer killed, power loss, a corrupt block): rebuild its MCAP files and ``metadata.yaml``.
 
 A killed :class:`~soul_ao.bag.writer.BagWriter` leaves MCAP files without summary or footer and no
-``metadata.yaml``. :func:`repair_bag` reads each file as a stream, keeps every complete record (all
-complete chunks, CRC-checked), stops at the first truncated or corrupt record, and rewrites the file
-with full indexes and summary. The chunk being built when the writer died was never on disk: it is
-the part lost, and the report gives the bytes dropped per file.
+``metadata.yaml``; a disk fault can corrupt a chunk in the middle of a file. :func:`repair_bag` reads
+each file as a stream of records, record by record, with bounded memory (one record at a time):
+
+- every complete, CRC-valid chunk is kept;
+- a chunk whose length is known but whose content is corrupt (CRC mismatch, undecodable) is skipped,
+  and what it held is reported from the message indexes that follow it (topics, message counts, log
+  time span) and from the frames missing between its neighbours (frame range per topic);
+- a record whose header is unreadable (garbage opcode, impossible length) is skipped by searching
+  forward for the next well-formed chunk or metadata record; what lies between is reported lost;
+- the unfinished tail (the chunk being built when the writer died never reached the disk) is lost.
+
+A damaged file is rewritten through :class:`~soul_ao.bag.writer.McapOut` (full indexes and summary,
+valid for ``pymcap-cli doctor``) with the bag-wide ``rosbag2`` metadata record; ``metadata.yaml`` is
+rebuilt with the recovered counts. The recorder's report (``custom_data``) is kept: from the old
+``metadata.yaml`` when it is readable, else from the last ``rosbag2`` record found in the files.
+:func:`check_bag` runs the same scan without writing, to tell whether (and how) a bag is damaged.
 """
 
 from __future__ import annotations
 
 import os
 import re
-from collections import defaultdict
+import struct
+import zlib
+from array import array
 from dataclasses import dataclass, field
+from io import BytesIO
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterator
 
+import numpy as np
 import yaml
-from mcap.records import Channel, Chunk, Footer, Header, Message, Metadata, Schema
-from mcap.stream_reader import StreamReader, breakup_chunk
-from mcap.writer import CompressionType, Writer
+from mcap.data_stream import ReadDataStream
+from mcap.opcode import Opcode
+from mcap.records import Channel, Chunk, Header, Message, MessageIndex, Metadata, Schema
 
-from soul_ao.bag.writer import PROFILE, ROS_DISTRO, _dump_yaml, build_metadata, write_metadata_yaml
+from soul_ao.bag.writer import (
+    DEFAULT_CHUNK_SIZE,
+    PROFILE,
+    ROS_DISTRO,
+    ROSBAG2_RECORD,
+    McapOut,
+    build_metadata,
+    open_unbuffered,
+    rosbag2_record,
+    write_metadata_yaml,
+)
 from soul_ao.errors import BagError
+
+MAGIC = b"\x89MCAP0\r\n"
+_RECORD_HEAD = struct.Struct("<BQ")
+_CHUNK_HEAD = struct.Struct("<QQQII")  # start, end, uncompressed size, crc, compression length
+_U32 = struct.Struct("<I")
+_U64 = struct.Struct("<Q")
+_MESSAGE_HEAD = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time
+_KNOWN_OPCODES = frozenset(int(op) for op in Opcode)
+_MAX_UNCOMPRESSED = 1 << 31  # a chunk claiming more than 2 GiB uncompressed is corrupt
+_SCAN_BLOCK = 4 << 20
+_RESYNC_OPCODES = re.compile(rb"[\x02\x06\x0c\x0f]")
+
+
+def _hint(bag: Path | str) -> str:
+    return f"run `soul-ao bag repair {bag}` to rebuild it"
+
+
+@dataclass(eq=False)
+class LostBlock:
+    """A part of an MCAP file that repair could not read, and what it held.
+
+    Attributes:
+        offset: byte offset of the block in the damaged file.
+        length: its length in bytes.
+        reason: why it was unreadable.
+        messages_per_topic: messages it held per topic, from the message indexes that follow a
+            chunk (empty when they are lost too, or for an unreadable record header).
+        start_ns, end_ns: log time span it held (None when unknown).
+        frames: per frame-convention topic, the frames missing between its neighbours as
+            ``(first, last)`` ranges (filled once the whole bag is read).
+        at_end: the unfinished tail of the file (nothing readable follows it).
+    """
+
+    offset: int
+    length: int
+    reason: str
+    messages_per_topic: dict[str, int] = field(default_factory=dict)
+    start_ns: int | None = None
+    end_ns: int | None = None
+    frames: dict[str, list[tuple[int, int]]] = field(default_factory=dict)
+    at_end: bool = False
+    _channel_counts: dict[int, int] = field(default_factory=dict, repr=False)
+    _before: dict[str, int] = field(default_factory=dict, repr=False)
+    _after: dict[str, int] = field(default_factory=dict, repr=False)
+    _noted: bool = field(default=False, repr=False)
+
+    @property
+    def message_count(self) -> int | None:
+        """Messages lost in this block, or None when the block's indexes were lost too."""
+        return sum(self.messages_per_topic.values()) if self.messages_per_topic else None
+
+    def __str__(self) -> str:
+        where = "at the end" if self.at_end else f"at byte {self.offset:,}"
+        text = f"lost {self.length:,} B {where} ({self.reason})"
+        topics = sorted(set(self.messages_per_topic) | set(self.frames))
+        parts = []
+        for topic in topics:
+            bits = []
+            if topic in self.messages_per_topic:
+                bits.append(f"{self.messages_per_topic[topic]} messages")
+            if self.frames.get(topic):
+                bits.append("frames " + ", ".join(f"{a}..{b}" if a != b else f"{a}" for a, b in self.frames[topic]))
+            parts.append(f"{topic}: {', '.join(bits)}")
+        if self.start_ns is not None and self.end_ns is not None:
+            parts.append(f"log time {self.start_ns}..{self.end_ns} ns")
+        if parts:
+            text += ": " + "; ".join(parts)
+        elif self.at_end:
+            text += ": what the writer had not yet written"
+            if self._before:
+                last = ", ".join(f"{t} {k}" for t, k in sorted(self._before.items()))
+                text += f" (last frames kept: {last})"
+        return text
 
 
 @dataclass
@@ -30,22 +129,25 @@ class FileRepair:
     """What repair found in one MCAP file."""
 
     path: str
-    complete: bool  # had a footer: nothing to repair
+    complete: bool  # readable from magic to footer with no damage: left as it is
     messages: int  # messages kept
-    lost_bytes: int  # bytes after the last complete record (an unfinished chunk or record)
-    stopped_because: str = ""  # why the stream read stopped early ('' when complete)
+    lost_bytes: int  # bytes that could not be read (all lost blocks)
+    stopped_because: str = ""  # why the file was damaged ('' when complete)
+    lost: list[LostBlock] = field(default_factory=list)
+    orphan_messages: int = 0  # messages dropped because their channel record was lost
 
 
 @dataclass
 class RepairReport:
-    """Result of :func:`repair_bag`.
+    """Result of :func:`repair_bag` (or of :func:`check_bag`, which writes nothing).
 
     Attributes:
         path: the bag directory.
         files: per-file findings, in file order.
         messages_per_topic: messages recovered per topic (all files).
-        metadata_path: the rewritten ``metadata.yaml``.
+        metadata_path: the rewritten ``metadata.yaml`` (None for :func:`check_bag`).
         backups: original damaged files kept beside the repaired ones.
+        custom_data: the ``custom_data`` kept (the recorder's report), or None.
     """
 
     path: Path
@@ -53,6 +155,7 @@ class RepairReport:
     messages_per_topic: dict[str, int] = field(default_factory=dict)
     metadata_path: Path | None = None
     backups: list[Path] = field(default_factory=list)
+    custom_data: dict[str, str] | None = None
 
     @property
     def message_count(self) -> int:
@@ -61,102 +164,278 @@ class RepairReport:
 
     @property
     def lost_bytes(self) -> int:
-        """Bytes dropped in all files (the unfinished tail of each damaged file)."""
+        """Bytes dropped in all files."""
         return sum(f.lost_bytes for f in self.files)
 
+    @property
+    def damaged(self) -> bool:
+        """True when some file was not complete."""
+        return any(not f.complete for f in self.files)
+
+    @property
+    def lost(self) -> list[tuple[str, LostBlock]]:
+        """(file, block) for every lost block, in file order."""
+        return [(f.path, b) for f in self.files for b in f.lost]
+
+    def describe_damage(self) -> list[str]:
+        """One line per damaged file and per lost block."""
+        lines = []
+        for f in self.files:
+            if f.complete:
+                continue
+            lines.append(f"file {f.path}: {f.stopped_because}")
+            lines.extend(f"  {b}" for b in f.lost)
+            if f.orphan_messages:
+                lines.append(f"  {f.orphan_messages} messages dropped: their channel record was in a lost block")
+        return lines
+
     def __str__(self) -> str:
-        lines = [f"repaired bag {self.path}: {self.message_count} messages recovered"]
+        verb = "repaired bag" if self.metadata_path is not None else "bag"
+        lines = [f"{verb} {self.path}: {self.message_count} messages recovered"]
         for topic, n in sorted(self.messages_per_topic.items()):
             lines.append(f"  {topic}: {n}")
         for f in self.files:
-            state = "complete" if f.complete else f"lost {f.lost_bytes} B at the end ({f.stopped_because})"
+            state = "complete" if f.complete else f"damaged, {f.lost_bytes:,} B lost"
             lines.append(f"  file {f.path}: {f.messages} messages, {state}")
+            for b in f.lost:
+                lines.append(f"    {b}")
+            if f.orphan_messages:
+                lines.append(f"    {f.orphan_messages} messages dropped: their channel record was in a lost block")
+        if self.custom_data:
+            lines.append(f"  custom_data kept: {', '.join(sorted(self.custom_data))}")
         return "\n".join(lines)
 
 
-@dataclass
-class _Scan:
-    header: Header | None = None
-    schemas: dict[int, Schema] = field(default_factory=dict)
-    channels: dict[int, Channel] = field(default_factory=dict)
-    messages: list[Message] = field(default_factory=list)
-    metadata: list[Metadata] = field(default_factory=list)
-    compression: str = ""
-    complete: bool = False
-    good_offset: int = 0
-    stopped_because: str = ""
+def _frame_of(data: bytes) -> int | None:
+    """The frame index of a frame-convention CDR message (``layout.dim[0].label == 'frame=<k>'``), else None."""
+    if len(data) < 16 or _U32.unpack_from(data, 4)[0] == 0:
+        return None
+    n = _U32.unpack_from(data, 8)[0]
+    label = data[12:12 + n - 1] if 0 < n <= 64 else b""
+    if not label.startswith(b"frame="):
+        return None
+    try:
+        return int(label[6:])
+    except ValueError:
+        return None
 
 
-def _scan(path: Path) -> _Scan:
-    """Stream-read ``path`` keeping every complete, CRC-valid record."""
-    scan = _Scan()
-    with open(path, "rb") as f:
-        reader = StreamReader(f, emit_chunks=True, validate_crcs=True)
-        it = reader.records
-        while True:
-            try:
-                record = next(it)
-            except StopIteration:
-                break
-            except Exception as err:  # truncated or corrupt record: stop here
-                scan.stopped_because = f"{type(err).__name__}: {err}" if str(err) else type(err).__name__
-                break
-            if isinstance(record, Chunk):
-                try:
-                    inner = breakup_chunk(record, validate_crc=True)
-                except Exception as err:
-                    scan.stopped_because = f"corrupt chunk: {type(err).__name__}: {err}"
+class _FileScan:
+    """Stream the records of one MCAP file, skipping what is unreadable (see the module docstring).
+
+    Iterating yields ``Schema``, ``Channel``, ``Message`` and ``Metadata`` records of the data
+    section in file order, and a :class:`LostBlock` where a part could not be read.
+    """
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self.header: Header | None = None
+        self.compression = ""
+        self.footer = False
+        self.lost: list[LostBlock] = []
+        self._f: Any = None
+        self._size = 0
+
+    # -- reading helpers -------------------------------------------------------------------------
+    def _read_at(self, offset: int, n: int) -> bytes:
+        self._f.seek(offset)
+        return self._f.read(n)
+
+    def _candidate(self, offset: int) -> bool:
+        """True when a well-formed chunk, metadata, data-end or footer record starts at ``offset``."""
+        head = self._read_at(offset, 9 + 32)
+        if len(head) < 9:
+            return False
+        opcode, length = _RECORD_HEAD.unpack_from(head)
+        if length > self._size - offset - 9:
+            return False
+        if opcode == Opcode.CHUNK:
+            if length < 40 or len(head) < 41:
+                return False
+            clen = _U32.unpack_from(head, 9 + 28)[0]  # after start, end, uncompressed size, crc
+            if clen > 8:
+                return False
+            more = self._read_at(offset + 41, clen + 8)
+            if len(more) < clen + 8 or more[:clen] not in (b"", b"zstd", b"lz4"):
+                return False
+            return _U64.unpack_from(more, clen)[0] == length - 40 - clen
+        if opcode == Opcode.METADATA:
+            if length < 8:
+                return False
+            name_len = _U32.unpack_from(head, 9)[0]
+            if name_len > min(1024, length - 8):
+                return False
+            rest = self._read_at(offset + 13 + name_len, 4)
+            return len(rest) == 4 and _U32.unpack_from(rest)[0] == length - 8 - name_len
+        if opcode == Opcode.DATA_END:
+            return length == 4
+        if opcode == Opcode.FOOTER:
+            return length == 20 and self._read_at(offset + 29, 8) == MAGIC
+        return False
+
+    def _resync(self, start: int) -> int | None:
+        """Offset of the next well-formed record at or after ``start``, or None."""
+        pos = start
+        while pos < self._size:
+            block = self._read_at(pos, _SCAN_BLOCK)
+            for match in _RESYNC_OPCODES.finditer(block):
+                if self._candidate(pos + match.start()):
+                    return pos + match.start()
+            pos += len(block)
+        return None
+
+    def _lose(self, offset: int, length: int, reason: str, *, at_end: bool = False) -> LostBlock:
+        block = LostBlock(offset=offset, length=length, reason=reason, at_end=at_end)
+        self.lost.append(block)
+        return block
+
+    # -- the scan --------------------------------------------------------------------------------
+    def __iter__(self) -> Iterator[Any]:
+        with open(self.path, "rb") as f:
+            self._f = f
+            self._size = os.fstat(f.fileno()).st_size
+            if f.read(8) != MAGIC:
+                raise BagError(f"{self.path} is not an MCAP file (no MCAP magic at its start)")
+            pos = 8
+            in_data = True
+            last_chunk_lost: LostBlock | None = None
+            while True:
+                head = self._read_at(pos, 9)
+                if len(head) < 9:
+                    if pos < self._size or not self.footer:
+                        why = "file ends inside a record header" if head else "file ends without footer"
+                        if pos < self._size or self._size > 8:
+                            self._lose(pos, self._size - pos, why, at_end=True)
                     break
-                scan.compression = record.compression or scan.compression
-            else:
-                inner = [record]
-            for rec in inner:
-                if isinstance(rec, Header):
-                    scan.header = rec
-                elif isinstance(rec, Schema):
-                    scan.schemas[rec.id] = rec
-                elif isinstance(rec, Channel):
-                    scan.channels[rec.id] = rec
-                elif isinstance(rec, Message):
-                    scan.messages.append(rec)
-                elif isinstance(rec, Metadata):
-                    scan.metadata.append(rec)
-                elif isinstance(rec, Footer):
-                    scan.complete = True
-            scan.good_offset = f.tell()
-            if scan.complete:
-                break
-    if scan.header is None:
-        raise BagError(f"{path} is not an MCAP file (no valid magic/header): {scan.stopped_because}")
-    return scan
+                opcode, length = _RECORD_HEAD.unpack(head)
+                if opcode not in _KNOWN_OPCODES or length > self._size - pos - 9:
+                    nxt = self._resync(pos + 1)
+                    if nxt is None:
+                        why = ("file ends inside a record (unfinished write)" if opcode in _KNOWN_OPCODES
+                               else f"unreadable record header (opcode 0x{opcode:02x}) and nothing readable after it")
+                        self._lose(pos, self._size - pos, why, at_end=True)
+                        break
+                    yield self._lose(pos, nxt - pos, f"unreadable record header (opcode 0x{opcode:02x}, length {length})")
+                    last_chunk_lost = None
+                    pos = nxt
+                    continue
+                body = self._read_at(pos + 9, length)
+                record_end = pos + 9 + length
+                if opcode == Opcode.CHUNK:
+                    last_chunk_lost = None
+                    try:
+                        records = self._chunk_records(body)
+                    except Exception as err:  # corrupt content of a chunk whose length is known
+                        last_chunk_lost = self._lose(pos, 9 + length, f"corrupt chunk: {_describe(err)}")
+                        try:
+                            start, end = struct.unpack_from("<QQ", body)
+                            if start <= end:
+                                last_chunk_lost.start_ns, last_chunk_lost.end_ns = start, end
+                        except struct.error:
+                            pass
+                        yield last_chunk_lost
+                    else:
+                        yield from records
+                elif opcode == Opcode.MESSAGE_INDEX:
+                    if last_chunk_lost is not None:
+                        try:
+                            index = MessageIndex.read(ReadDataStream(BytesIO(body)))
+                        except Exception:
+                            pass  # the lost chunk's count for this channel stays unknown
+                        else:
+                            counts = last_chunk_lost._channel_counts
+                            counts[index.channel_id] = counts.get(index.channel_id, 0) + len(index.records)
+                elif in_data and opcode in (Opcode.SCHEMA, Opcode.CHANNEL, Opcode.MESSAGE, Opcode.METADATA, Opcode.HEADER):
+                    try:
+                        record = _parse(opcode, body)
+                    except Exception as err:
+                        yield self._lose(pos, 9 + length, f"corrupt {Opcode(opcode).name.lower()} record: {_describe(err)}")
+                    else:
+                        if isinstance(record, Header):
+                            self.header = record
+                        else:
+                            yield record
+                elif opcode == Opcode.DATA_END:
+                    in_data = False
+                elif opcode == Opcode.FOOTER:
+                    if self._read_at(record_end, 8) == MAGIC and record_end + 8 == self._size:
+                        self.footer = True
+                    else:
+                        self._lose(record_end, self._size - record_end, "no MCAP magic after the footer", at_end=True)
+                    break
+                else:
+                    last_chunk_lost = None
+                pos = record_end
+        self._f = None
+        if self.header is None:
+            raise BagError(f"{self.path} is not an MCAP file (no readable MCAP header record)")
+
+    def _chunk_records(self, body: bytes) -> list[Any]:
+        chunk = Chunk.read(ReadDataStream(BytesIO(body)))
+        if chunk.compression not in ("", "zstd", "lz4"):
+            raise ValueError(f"unknown chunk compression {chunk.compression!r}")
+        if chunk.uncompressed_size > _MAX_UNCOMPRESSED:
+            raise ValueError(f"chunk claims {chunk.uncompressed_size} B uncompressed")
+        if chunk.compression == "zstd":
+            import zstandard
+
+            data = zstandard.ZstdDecompressor().decompress(chunk.data, max_output_size=chunk.uncompressed_size)
+        elif chunk.compression == "lz4":
+            import lz4.frame
+
+            data = lz4.frame.decompress(chunk.data)
+        else:
+            data = chunk.data
+        if len(data) != chunk.uncompressed_size:
+            raise ValueError(f"chunk holds {len(data)} B, its header says {chunk.uncompressed_size}")
+        if chunk.uncompressed_crc != 0 and zlib.crc32(data) != chunk.uncompressed_crc:
+            raise ValueError("chunk checksum (CRC32) mismatch")
+        if chunk.compression:
+            self.compression = chunk.compression
+        records = []
+        view = memoryview(data)
+        pos = 0
+        while pos < len(data):
+            opcode, length = _RECORD_HEAD.unpack_from(view, pos)
+            if pos + 9 + length > len(data):
+                raise ValueError("a record runs past the end of its chunk")
+            if opcode in (Opcode.SCHEMA, Opcode.CHANNEL, Opcode.MESSAGE):
+                records.append(_parse(opcode, bytes(view[pos + 9:pos + 9 + length])))
+            pos += 9 + length
+        return records
 
 
-def _rewrite(path: Path, scan: _Scan, bag_metadata: dict[str, Any] | None, ros_distro: str) -> None:
-    tmp = path.with_name(path.name + ".repairing")
-    compression = CompressionType.ZSTD if scan.compression == "zstd" else CompressionType.NONE
-    with open(tmp, "wb") as out:
-        writer = Writer(out, compression=compression)
-        writer.start(profile=scan.header.profile if scan.header else PROFILE, library="soul_ao.bag.repair")
-        schema_ids: dict[int, int] = {}
-        for sid, schema in scan.schemas.items():
-            schema_ids[sid] = writer.register_schema(schema.name, schema.encoding, schema.data)
-        channel_ids: dict[int, int] = {}
-        for cid, ch in scan.channels.items():
-            channel_ids[cid] = writer.register_channel(
-                ch.topic, ch.message_encoding, schema_ids.get(ch.schema_id, 0), dict(ch.metadata)
-            )
-        for msg in scan.messages:
-            if msg.channel_id in channel_ids:
-                writer.add_message(
-                    channel_ids[msg.channel_id], msg.log_time, msg.data, msg.publish_time, msg.sequence
-                )
-        for md in scan.metadata:
-            if md.name != "rosbag2":
-                writer.add_metadata(md.name, dict(md.metadata))
-        if bag_metadata is not None:
-            writer.add_metadata("rosbag2", {"serialized_metadata": _dump_yaml(bag_metadata), "ROS_DISTRO": ros_distro})
-        writer.finish()
-    os.replace(tmp, path)
+def _parse(opcode: int, body: bytes) -> Any:
+    if opcode == Opcode.MESSAGE:
+        channel_id, sequence, log_time, publish_time = _MESSAGE_HEAD.unpack_from(body)
+        return Message(channel_id=channel_id, sequence=sequence, log_time=log_time, publish_time=publish_time,
+                       data=body[_MESSAGE_HEAD.size:])
+    stream = ReadDataStream(BytesIO(body))
+    if opcode == Opcode.SCHEMA:
+        return Schema.read(stream)
+    if opcode == Opcode.CHANNEL:
+        return Channel.read(stream)
+    if opcode == Opcode.METADATA:
+        return Metadata.read(stream)
+    return Header.read(stream)
+
+
+def _describe(err: BaseException) -> str:
+    return f"{type(err).__name__}: {err}" if str(err) else type(err).__name__
+
+
+def _quick_complete(path: Path) -> bool:
+    """True when ``path`` ends with a footer record and the MCAP magic (the writer finished it)."""
+    try:
+        with open(path, "rb") as f:
+            size = os.fstat(f.fileno()).st_size
+            if size < 8 + 29 + 8:
+                return False
+            f.seek(size - 37)
+            tail = f.read(37)
+    except OSError:
+        return False
+    return tail[-8:] == MAGIC and tail[0] == Opcode.FOOTER and _U64.unpack_from(tail, 1)[0] == 20
 
 
 def _bag_files(bag: Path) -> list[Path]:
@@ -167,81 +446,311 @@ def _bag_files(bag: Path) -> list[Path]:
     return [p for _, p in sorted(found)]
 
 
-def repair_bag(path: str | os.PathLike[str], *, keep_original: bool = True, ros_distro: str = ROS_DISTRO) -> RepairReport:
-    """Rebuild the damaged MCAP files of the bag at ``path`` and its ``metadata.yaml``.
+@dataclass
+class _TopicState:
+    type_name: str
+    qos: list[Any]
+    type_hash: str
+    count: int = 0
+    frames: array = field(default_factory=lambda: array("q"))
+    last_frame: int | None = None
 
-    Args:
-        path: the bag directory.
-        keep_original: keep each damaged file as ``<file>.damaged`` beside the repaired one.
-        ros_distro: ``ros_distro`` to write when the bag does not record one.
 
-    Raises:
-        BagError: the directory is missing, holds no MCAP file, or a file is not MCAP at all.
-    """
+class _Output:
+    """The rewrite of one damaged file: an :class:`McapOut` on ``<file>.repairing``, ids remapped."""
+
+    def __init__(self, path: Path, profile: str, compression: str) -> None:
+        self.path = path
+        self.tmp = path.with_name(path.name + ".repairing")
+        self.stream = open_unbuffered(self.tmp, exclusive=False)
+        self.out = McapOut(self.stream, chunk_size=DEFAULT_CHUNK_SIZE, compression=compression,
+                           profile=profile, library="soul_ao.bag.repair")
+        self.schema_ids: dict[int, int] = {}
+        self.channel_ids: dict[int, int] = {}
+
+    def close(self) -> None:
+        self.stream.close()
+
+
+class _Repair:
+    """One pass over the bag's files: count, track frames, rewrite the damaged files (when writing)."""
+
+    def __init__(self, bag: Path, *, write: bool, ros_distro: str = ROS_DISTRO) -> None:
+        self.bag = bag
+        self.write = write
+        self.default_distro = ros_distro
+        self.topics: dict[str, _TopicState] = {}
+        self.rosbag2_records: list[dict[str, str]] = []
+        self.outputs: list[_Output] = []
+        self.file_rows: list[tuple[str, int, int, int]] = []
+        self.report = RepairReport(path=bag)
+        self._open_losses: list[LostBlock] = []
+
+    def snapshot(self) -> tuple:
+        """What :meth:`restore` needs to undo the next :meth:`run_file`."""
+        topics = {name: (t.count, len(t.frames), t.last_frame) for name, t in self.topics.items()}
+        return topics, len(self.rosbag2_records), len(self.file_rows), list(self._open_losses)
+
+    def restore(self, saved: tuple) -> None:
+        topics, n_records, n_rows, open_losses = saved
+        for name in list(self.topics):
+            if name not in topics:
+                del self.topics[name]
+                continue
+            t = self.topics[name]
+            t.count, n_frames, t.last_frame = topics[name]
+            del t.frames[n_frames:]
+        del self.rosbag2_records[n_records:]
+        del self.file_rows[n_rows:]
+        self._open_losses = open_losses
+
+    def run_file(self, path: Path, *, rewrite: bool) -> FileRepair:
+        scan = _FileScan(path)
+        schemas: dict[int, Schema] = {}
+        channels: dict[int, Channel] = {}
+        output: _Output | None = None
+        kept = orphans = 0
+        start = end = None
+        try:
+            for record in scan:
+                if isinstance(record, LostBlock):
+                    self._lost(record)
+                    continue
+                if isinstance(record, Metadata):
+                    if record.name == ROSBAG2_RECORD:
+                        self.rosbag2_records.append(dict(record.metadata))
+                    elif output is not None or rewrite:
+                        output = output or self._output(path, scan)
+                        output.out.writer.add_metadata(record.name, dict(record.metadata))
+                    continue
+                if rewrite and output is None:
+                    output = self._output(path, scan)
+                if isinstance(record, Schema):
+                    schemas[record.id] = record
+                    if output is not None and record.id not in output.schema_ids:
+                        output.schema_ids[record.id] = output.out.register_schema(record.name, record.encoding, record.data)
+                elif isinstance(record, Channel):
+                    channels[record.id] = record
+                    self._topic(record, schemas)
+                    if output is not None and record.id not in output.channel_ids:
+                        output.channel_ids[record.id] = output.out.register_channel(
+                            record.topic, record.message_encoding, output.schema_ids.get(record.schema_id, 0),
+                            dict(record.metadata))
+                elif isinstance(record, Message):
+                    ch = channels.get(record.channel_id)
+                    if ch is None:
+                        orphans += 1
+                        continue
+                    self._message(ch.topic, record.data)
+                    if output is not None:
+                        output.out.add_message(output.channel_ids[record.channel_id], record.log_time, record.data,
+                                               record.publish_time, record.sequence)
+                    kept += 1
+                    start = record.log_time if start is None else min(start, record.log_time)
+                    end = record.log_time if end is None else max(end, record.log_time)
+        except BaseException:
+            if output is not None:
+                output.close()
+                output.tmp.unlink(missing_ok=True)
+            raise
+        for block in scan.lost:
+            if block._channel_counts:
+                for cid, n in block._channel_counts.items():
+                    topic = channels[cid].topic if cid in channels else f"(channel {cid}, record lost)"
+                    block.messages_per_topic[topic] = block.messages_per_topic.get(topic, 0) + n
+        if scan.lost and scan.lost[-1].at_end:
+            self._lost(scan.lost[-1])
+        self.file_rows.append((path.name, start or 0, (end - start) if start is not None else 0, kept))
+        complete = scan.footer and not scan.lost and orphans == 0
+        if output is not None:
+            if complete:  # nothing to repair after all
+                output.close()
+                output.tmp.unlink(missing_ok=True)
+            else:
+                self.outputs.append(output)
+        reasons = [b.reason for b in scan.lost]
+        if orphans:
+            reasons.append(f"{orphans} messages whose channel record was lost")
+        return FileRepair(
+            path=path.name,
+            complete=complete,
+            messages=kept,
+            lost_bytes=sum(b.length for b in scan.lost),
+            stopped_because="" if complete else "; ".join(dict.fromkeys(reasons)) or "end of file before footer",
+            lost=scan.lost,
+            orphan_messages=orphans,
+        )
+
+    def _output(self, path: Path, scan: _FileScan) -> _Output:
+        profile = scan.header.profile if scan.header is not None else PROFILE
+        return _Output(path, profile, scan.compression)
+
+    def _topic(self, ch: Channel, schemas: dict[int, Schema]) -> None:
+        if ch.topic in self.topics:
+            return
+        schema = schemas.get(ch.schema_id)
+        qos_text = ch.metadata.get("offered_qos_profiles", "")
+        try:
+            qos = (yaml.safe_load(qos_text) or []) if qos_text else []
+        except yaml.YAMLError:
+            qos = []
+        self.topics[ch.topic] = _TopicState(schema.name if schema else "", qos, ch.metadata.get("topic_type_hash", ""))
+
+    def _message(self, topic: str, data: bytes) -> None:
+        state = self.topics[topic]
+        state.count += 1
+        frame = _frame_of(data)
+        if frame is None:
+            return
+        state.frames.append(frame)
+        state.last_frame = frame if state.last_frame is None else max(state.last_frame, frame)
+        if self._open_losses:
+            for block in self._open_losses:
+                if topic in block._before:
+                    block._after.setdefault(topic, frame)
+            self._open_losses = [b for b in self._open_losses if len(b._after) < len(b._before)]
+
+    def _lost(self, block: LostBlock) -> None:
+        if block._noted:
+            return
+        block._noted = True
+        block._before = {t: s.last_frame for t, s in self.topics.items() if s.last_frame is not None}
+        if block._before and not block.at_end:
+            self._open_losses.append(block)
+
+    def finish(self) -> None:
+        """Fill the lost frame ranges, build the bag metadata, finish the rewrites."""
+        for f in self.report.files:
+            for block in f.lost:
+                self._frame_ranges(block)
+        counts = {name: t.count for name, t in self.topics.items()}
+        used = [r for r in self.file_rows if r[3]]
+        start_ns = min((r[1] for r in used), default=0)
+        end_ns = max((r[1] + r[2] for r in used), default=0)
+        custom, distro = self._kept_custom_data()
+        self.report.custom_data = custom
+        self.report.messages_per_topic = {k: v for k, v in counts.items()}
+        if not self.write:
+            return
+        info = build_metadata(
+            topics=[(name, t.type_name, t.qos, t.type_hash, t.count) for name, t in self.topics.items()],
+            files=self.file_rows,
+            starting_time_ns=start_ns,
+            duration_ns=end_ns - start_ns,
+            ros_distro=distro,
+            custom_data=custom,
+        )
+        for output in self.outputs:
+            output.out.finish([rosbag2_record(info, distro)])
+            output.close()
+        self.report.metadata_path = write_metadata_yaml(self.bag, info)
+
+    def _frame_ranges(self, block: LostBlock) -> None:
+        for topic, before in block._before.items():
+            if block.messages_per_topic and topic not in block.messages_per_topic:
+                continue
+            after = block._after.get(topic)
+            if after is None:
+                continue
+            lo, hi = min(before, after), max(before, after)
+            if hi - lo <= 1:
+                continue
+            window = np.arange(lo + 1, hi, dtype=np.int64)
+            frames = np.frombuffer(self.topics[topic].frames, dtype=np.int64)
+            missing = np.setdiff1d(window, frames[(frames > lo) & (frames < hi)], assume_unique=False)
+            if missing.size:
+                breaks = np.flatnonzero(np.diff(missing) != 1)
+                firsts = np.concatenate(([missing[0]], missing[breaks + 1]))
+                lasts = np.concatenate((missing[breaks], [missing[-1]]))
+                block.frames[topic] = [(int(a), int(b)) for a, b in zip(firsts, lasts)]
+
+    def _kept_custom_data(self) -> tuple[dict[str, str] | None, str]:
+        """custom_data and ros_distro to keep: metadata.yaml's when readable, else the last rosbag2 record's."""
+        sources: list[dict[str, Any]] = []
+        try:
+            old = yaml.safe_load((self.bag / "metadata.yaml").read_text(encoding="utf-8"))
+            if isinstance(old, dict) and isinstance(old.get("rosbag2_bagfile_information"), dict):
+                sources.append(old["rosbag2_bagfile_information"])
+        except (OSError, UnicodeDecodeError, yaml.YAMLError):
+            pass
+        for record in reversed(self.rosbag2_records):
+            try:
+                info = yaml.safe_load(record.get("serialized_metadata", ""))
+            except yaml.YAMLError:
+                continue
+            if isinstance(info, dict):
+                info = info.get("rosbag2_bagfile_information", info)
+                if not info.get("ros_distro") and record.get("ROS_DISTRO"):
+                    info = dict(info, ros_distro=record["ROS_DISTRO"])
+                sources.append(info)
+        custom = next((s["custom_data"] for s in sources if isinstance(s.get("custom_data"), dict)), None)
+        distro = next((s["ros_distro"] for s in sources if isinstance(s.get("ros_distro"), str) and s["ros_distro"]),
+                      self.default_distro)
+        return ({str(k): str(v) for k, v in custom.items()} if custom else None), distro
+
+
+def _run(path: str | os.PathLike[str], *, write: bool, keep_original: bool = True,
+         ros_distro: str = ROS_DISTRO) -> RepairReport:
     bag = Path(path)
     if not bag.is_dir():
+        if bag.is_file() and bag.suffix == ".mcap":
+            raise BagError(f"{bag} is a file: give the bag directory that holds it ({bag.parent})")
         raise BagError(f"bag directory {bag} does not exist")
     files = _bag_files(bag)
     if not files:
         raise BagError(f"bag {bag} holds no .mcap file")
-    report = RepairReport(path=bag)
-    scans = [(p, _scan(p)) for p in files]
-
-    topics: dict[str, dict[str, Any]] = {}
-    counts: dict[str, int] = defaultdict(int)
-    file_rows: list[tuple[str, int, int, int]] = []
-    for p, scan in scans:
-        for ch in scan.channels.values():
-            if ch.topic not in topics:
-                schema = scan.schemas.get(ch.schema_id)
-                qos_text = ch.metadata.get("offered_qos_profiles", "")
-                topics[ch.topic] = {
-                    "type": schema.name if schema else "",
-                    "qos": yaml.safe_load(qos_text) or [] if qos_text else [],
-                    "hash": ch.metadata.get("topic_type_hash", ""),
-                }
-        for msg in scan.messages:
-            ch = scan.channels.get(msg.channel_id)
-            if ch is not None:
-                counts[ch.topic] += 1
-        times = [m.log_time for m in scan.messages]
-        start = min(times, default=0)
-        file_rows.append((p.name, start, (max(times) - start) if times else 0, len(scan.messages)))
-        size = p.stat().st_size
-        report.files.append(
-            FileRepair(
-                path=p.name,
-                complete=scan.complete,
-                messages=len(scan.messages),
-                lost_bytes=0 if scan.complete else size - scan.good_offset,
-                stopped_because="" if scan.complete else (scan.stopped_because or "end of file before footer"),
-            )
-        )
-
-    used = [r for r in file_rows if r[3]]
-    start_ns = min((r[1] for r in used), default=0)
-    end_ns = max((r[1] + r[2] for r in used), default=0)
-    info = build_metadata(
-        topics=[(name, t["type"], t["qos"], t["hash"], counts[name]) for name, t in topics.items()],
-        files=file_rows,
-        starting_time_ns=start_ns,
-        duration_ns=end_ns - start_ns,
-        ros_distro=ros_distro,
-    )
-    for p, scan in scans:
-        if scan.complete:
-            continue
-        if keep_original:
-            backup = p.with_name(p.name + ".damaged")
-            os.replace(p, backup)
-            report.backups.append(backup)
-            p_src = backup
-        else:
-            p_src = p
+    job = _Repair(bag, write=write, ros_distro=ros_distro)
+    try:
+        for p in files:
+            rewrite = write and not _quick_complete(p)
+            saved = job.snapshot()
+            result = job.run_file(p, rewrite=rewrite)
+            if write and not rewrite and not result.complete:
+                # it had a footer but is damaged inside: read it again, rewriting it this time
+                job.restore(saved)
+                result = job.run_file(p, rewrite=True)
+            job.report.files.append(result)
+        job.finish()
+    except BaseException:
+        for output in job.outputs:
+            output.close()
+            output.tmp.unlink(missing_ok=True)
+        raise
+    for output in job.outputs:
+        p = output.path
         try:
-            _rewrite(p, scan, info, ros_distro)
+            if keep_original:
+                backup = p.with_name(p.name + ".damaged")
+                os.replace(p, backup)
+                job.report.backups.append(backup)
+            os.replace(output.tmp, p)
         except OSError as err:
-            raise BagError(f"cannot rewrite {p} (original kept at {p_src}): {err.strerror or err}") from err
-    report.messages_per_topic = dict(counts)
-    report.metadata_path = write_metadata_yaml(bag, info)
-    return report
+            raise BagError(f"cannot replace {p} by its repaired copy {output.tmp}: {err.strerror or err}") from err
+    return job.report
+
+
+def repair_bag(path: str | os.PathLike[str], *, keep_original: bool = True,
+               ros_distro: str = ROS_DISTRO) -> RepairReport:
+    """Rebuild the damaged MCAP files of the bag at ``path`` and its ``metadata.yaml``.
+
+    Memory stays bounded (one record read at a time, one chunk per rewritten file being built),
+    whatever the bag's size.
+
+    Args:
+        path: the bag directory.
+        keep_original: keep each damaged file as ``<file>.damaged`` beside the repaired one.
+        ros_distro: ``ros_distro`` to write when neither metadata.yaml nor a rosbag2 record gives one.
+
+    Raises:
+        BagError: the directory is missing, holds no MCAP file, or a file is not MCAP at all.
+    """
+    return _run(path, write=True, keep_original=keep_original, ros_distro=ros_distro)
+
+
+def check_bag(path: str | os.PathLike[str]) -> RepairReport:
+    """Read every MCAP file of the bag (CRC-checking every chunk) and report damage; write nothing.
+
+    Raises:
+        BagError: the directory is missing, holds no MCAP file, or a file is not MCAP at all.
+    """
+    return _run(path, write=False)
