@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import Iterator
 
 import numpy as np
+import yaml
 
 from soul_ao.bag.cdr import decode_frames
 from soul_ao.errors import BagError
@@ -71,20 +72,56 @@ class FrameSeries:
         return bool(self.missing_frames.size or self.duplicate_frames.size)
 
 
+def _damage(path: Path) -> str | None:
+    """What is wrong with the MCAP files of bag ``path`` (ending in the repair hint when repair can help), or None."""
+    from soul_ao.bag.repair import check_bag, repair_hint
+
+    try:
+        report = check_bag(path)
+    except BagError as err:  # not MCAP at all: repair cannot help
+        return str(err)
+    if not report.damaged:
+        return None
+    return f"it is damaged: {report.damage_summary()}; {repair_hint(path)}"
+
+
+def _check_metadata_yaml(path: Path) -> None:
+    """Raise a BagError naming the problem when ``path/metadata.yaml`` is missing or not rosbag2 metadata."""
+    from soul_ao.bag.repair import repair_hint
+
+    meta = path / "metadata.yaml"
+    if not meta.exists():
+        if not any(path.glob("*.mcap")):
+            raise BagError(f"{path} is not a bag: it holds neither metadata.yaml nor a .mcap file")
+        raise BagError(f"bag {path} has no metadata.yaml (was the recorder killed?); {repair_hint(path)} "
+                       f"from its MCAP files")
+    try:
+        info = yaml.safe_load(meta.read_bytes().decode("utf-8"))
+        problem = None if isinstance(info, dict) and isinstance(info.get("rosbag2_bagfile_information"), dict) \
+            else "no rosbag2_bagfile_information mapping"
+    except UnicodeDecodeError as err:
+        problem = f"not UTF-8 text (byte 0x{err.object[err.start]:02x} at offset {err.start})"
+    except yaml.YAMLError as err:
+        problem = f"not valid YAML ({str(err).splitlines()[0]})"
+    except OSError as err:
+        problem = f"unreadable ({err.strerror or err})"
+    if problem:
+        raise BagError(f"bag {path}: {meta} is not rosbag2 metadata: {problem}; {repair_hint(path)} "
+                       f"from its MCAP files")
+
+
 def _rosbags_reader(path: Path):
     from rosbags.rosbag2 import Reader
 
     if not path.exists():
         raise BagError(f"bag {path} does not exist")
-    if path.is_dir() and not (path / "metadata.yaml").exists():
-        raise BagError(
-            f"bag {path} has no metadata.yaml (recorder killed?); run soul_ao.bag.repair.repair_bag({str(path)!r})"
-        )
+    if path.is_dir():
+        _check_metadata_yaml(path)
     try:
         reader = Reader(path)
         reader.open()
     except Exception as err:  # rosbags raises ReaderError, but corrupt MCAP files raise others
-        raise BagError(f"cannot open bag {path}: {err}") from err
+        raise BagError(f"cannot open bag {path}: {_damage(path) or err}") from err
     return reader
 
 
@@ -135,7 +172,7 @@ def iter_raw(path: str | os.PathLike[str], topics: list[str] | None = None) -> I
         except BagError:
             raise
         except Exception as err:
-            raise BagError(f"cannot read messages of bag {path}: {err}") from err
+            raise BagError(f"cannot read messages of bag {path}: {_damage(path) or err}") from err
     finally:
         reader.close()
 

@@ -62,7 +62,8 @@ _SCAN_BLOCK = 4 << 20
 _RESYNC_OPCODES = re.compile(rb"[\x02\x06\x0c\x0f]")
 
 
-def _hint(bag: Path | str) -> str:
+def repair_hint(bag: Path | str) -> str:
+    """The advice every message about a damaged bag ends with."""
     return f"run `soul-ao bag repair {bag}` to rebuild it"
 
 
@@ -116,7 +117,7 @@ class LostBlock:
             parts.append(f"log time {self.start_ns}..{self.end_ns} ns")
         if parts:
             text += ": " + "; ".join(parts)
-        elif self.at_end:
+        elif self.at_end and "no message lost" not in self.reason:
             text += ": what the writer had not yet written"
             if self._before:
                 last = ", ".join(f"{t} {k}" for t, k in sorted(self._before.items()))
@@ -177,13 +178,22 @@ class RepairReport:
         """(file, block) for every lost block, in file order."""
         return [(f.path, b) for f in self.files for b in f.lost]
 
+    def damage_summary(self) -> str:
+        """One line: which files are damaged, how, and how much was lost."""
+        parts = []
+        for f in self.files:
+            if not f.complete:
+                blocks = f"{len(f.lost)} unreadable block{'s' if len(f.lost) != 1 else ''}, {f.lost_bytes:,} B"
+                parts.append(f"{f.path}: {f.stopped_because} ({blocks})")
+        return "; ".join(parts)
+
     def describe_damage(self) -> list[str]:
         """One line per damaged file and per lost block."""
         lines = []
         for f in self.files:
             if f.complete:
                 continue
-            lines.append(f"file {f.path}: {f.stopped_because}")
+            lines.append(f"file {f.path}: {f.messages} messages readable, {f.lost_bytes:,} B unreadable")
             lines.extend(f"  {b}" for b in f.lost)
             if f.orphan_messages:
                 lines.append(f"  {f.orphan_messages} messages dropped: their channel record was in a lost block")
@@ -302,14 +312,20 @@ class _FileScan:
             while True:
                 head = self._read_at(pos, 9)
                 if len(head) < 9:
-                    if pos < self._size or not self.footer:
+                    if not in_data:
+                        self._lose(pos, self._size - pos, "file ends inside its summary section, before the footer "
+                                   "(no message lost)", at_end=True)
+                    elif pos < self._size or not self.footer:
                         why = "file ends inside a record header" if head else "file ends without footer"
-                        if pos < self._size or self._size > 8:
-                            self._lose(pos, self._size - pos, why, at_end=True)
+                        self._lose(pos, self._size - pos, why, at_end=True)
                     break
                 opcode, length = _RECORD_HEAD.unpack(head)
                 if opcode not in _KNOWN_OPCODES or length > self._size - pos - 9:
                     nxt = self._resync(pos + 1)
+                    if nxt is None and not in_data:
+                        self._lose(pos, self._size - pos, "file ends inside its summary section, before the footer "
+                                   "(no message lost)", at_end=True)
+                        break
                     if nxt is None:
                         why = ("file ends inside a record (unfinished write)" if opcode in _KNOWN_OPCODES
                                else f"unreadable record header (opcode 0x{opcode:02x}) and nothing readable after it")
@@ -421,6 +437,8 @@ def _parse(opcode: int, body: bytes) -> Any:
 
 
 def _describe(err: BaseException) -> str:
+    if type(err) is ValueError and str(err):  # raised here, the message says it all
+        return str(err)
     return f"{type(err).__name__}: {err}" if str(err) else type(err).__name__
 
 
