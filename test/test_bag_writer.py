@@ -44,6 +44,7 @@ def test_type_hash_from_msg_defs_matches_facts_and_rosbags() -> None:
     store = get_typestore(Stores.ROS2_KILTED)
     for t in (schemas.PARAMETER_EVENT, schemas.LOG, "std_msgs/msg/MultiArrayLayout", "builtin_interfaces/msg/Time"):
         assert schemas.type_hash(t) == store.hash_rihs01(t), t
+        assert schemas.computed_type_hash(t, schemas.MSG_DEFS_DIR) == store.hash_rihs01(t), t
 
 
 def test_schema_text_has_dependency_blocks() -> None:
@@ -222,3 +223,54 @@ def test_write_failure_mid_run_raises_on_that_write(tmp_path: Path, monkeypatch:
             w.write("/soul/modal_measurement", encode_frame(k, data[k], ["modes"]), T0 + k)
             written += 1
     assert 10 < written < 25  # 50 kB / 2.7 kB per message
+
+
+# -- schema text: the installed definitions verbatim (issue 8, item 17) --
+
+ROS_TYPES = ["std_msgs/msg/Float32MultiArray", "std_msgs/msg/MultiArrayLayout", "std_msgs/msg/MultiArrayDimension",
+             "std_msgs/msg/String", "builtin_interfaces/msg/Time", "rcl_interfaces/msg/Log",
+             "rcl_interfaces/msg/Parameter", "rcl_interfaces/msg/ParameterValue", "rcl_interfaces/msg/ParameterEvent"]
+TYPES_OF_ARRAY = ROS_TYPES[:3]
+
+
+def _installed(type_name: str) -> Path:
+    pytest.importorskip(type_name.split("/")[0], reason="ROS wheels not installed")
+    share = schemas.installed_share_dir(type_name.split("/")[0])
+    assert share is not None, f"{type_name}: package importable but its share folder not found"
+    return share / "msg" / f"{type_name.split('/')[-1]}.msg"
+
+
+def test_schema_embeds_the_installed_std_msgs_text_verbatim(tmp_path: Path) -> None:
+    installed = {t: _installed(t).read_text(encoding="utf-8") for t in TYPES_OF_ARRAY}
+    bag = tmp_path / "verbatim"
+    _write_bag(bag, {"/soul/modal_measurement": _frames(3, 4)})
+    with open(bag / "verbatim_0.mcap", "rb") as f:  # read back with mcap's own reader
+        (schema,) = make_reader(f).get_summary().schemas.values()
+    text = schema.data.decode("utf-8")
+    blocks = text.split("\n" + "=" * 80 + "\n")
+    assert blocks[0] == installed["std_msgs/msg/Float32MultiArray"]
+    assert blocks[1] == "MSG: std_msgs/MultiArrayLayout\n" + installed["std_msgs/msg/MultiArrayLayout"]
+    assert blocks[2] == "MSG: std_msgs/MultiArrayDimension\n" + installed["std_msgs/msg/MultiArrayDimension"]
+    assert "soul_ao" not in text and "deprecated as of Foxy" in text  # upstream comments kept
+
+
+@pytest.mark.parametrize("type_name", ROS_TYPES)
+def test_msg_defs_fallback_is_the_installed_text_and_hash(type_name: str) -> None:
+    """msg_defs/ (used without ROS) holds the installed files verbatim, and hashes as rosidl generated."""
+    installed = _installed(type_name)
+    assert schemas.definition_path(type_name) == installed
+    fallback = schemas.definition_path(type_name, schemas.MSG_DEFS_DIR)
+    assert fallback.read_bytes() == installed.read_bytes(), f"msg_defs/{type_name} differs from {installed}"
+    generated = schemas.installed_type_hash(type_name)
+    assert generated and generated.startswith("RIHS01_")
+    assert schemas.computed_type_hash(type_name, schemas.MSG_DEFS_DIR) == generated
+    assert schemas.type_hash(type_name) == generated
+
+
+def test_without_ros_the_msg_defs_are_used(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(schemas, "installed_share_dir", lambda package: None)
+    monkeypatch.setattr(schemas, "installed_type_hash", lambda type_name: None)
+    path = schemas.definition_path(schemas.FLOAT32_MULTI_ARRAY)
+    assert path == schemas.MSG_DEFS_DIR / "std_msgs" / "msg" / "Float32MultiArray.msg"
+    assert schemas.type_hash(schemas.FLOAT32_MULTI_ARRAY) == FACTS_HASH
+    assert schemas.message_definition(schemas.FLOAT32_MULTI_ARRAY).startswith(path.read_text(encoding="utf-8"))

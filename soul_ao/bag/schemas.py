@@ -1,4 +1,11 @@
-"""rosbag2 ``ros2msg`` schema texts and RIHS01 type hashes, built from the ``.msg`` files in ``msg_defs/``.
+"""rosbag2 ``ros2msg`` schema texts and RIHS01 type hashes, built from the installed ``.msg`` files.
+
+Definitions come, as ``ros2 bag record`` takes them, from the ``share/<pkg>/msg/<Type>.msg`` files
+of the installed ROS packages (found through the ament index when ``AMENT_PREFIX_PATH`` is set, else
+beside the importable Python package, as the ROS wheels install them), embedded verbatim, upstream
+comments included. Without ROS installed, ``msg_defs/`` holds verbatim copies of the Kilted files of
+the types soul_ao records. (soul_ao's frame convention for ``Float32MultiArray`` is documented in
+:mod:`soul_ao.bag.cdr`, not in the schema text.)
 
 The schema text follows rosbag2's ``LocalMessageDefinitionSource``: the root ``.msg`` text, then for
 each dependency (depth first, dependencies of one type in sorted order, each type once) a newline, a
@@ -10,8 +17,11 @@ JSON type description (fields only, no constants or defaults, referenced types s
 from __future__ import annotations
 
 import hashlib
+import importlib.util
 import json
+import os
 import re
+import sys
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
@@ -19,7 +29,7 @@ from pathlib import Path
 from soul_ao.errors import BagError
 
 MSG_DEFS_DIR = Path(__file__).resolve().parents[2] / "msg_defs"
-"""Folder holding ``<pkg>/msg/<Type>.msg`` definitions (ROS 2 Kilted field lines)."""
+"""Folder holding ``<pkg>/msg/<Type>.msg`` definitions (verbatim copies of the ROS 2 Kilted files)."""
 
 SCHEMA_ENCODING = "ros2msg"
 DELIMITER = "=" * 80
@@ -77,17 +87,62 @@ def _msg_path(type_name: str, msg_dir: Path) -> Path:
 
 
 @lru_cache(maxsize=None)
-def _read_msg_cached(type_name: str, msg_dir: str) -> str:
-    path = _msg_path(type_name, Path(msg_dir))
+def installed_share_dir(package: str) -> Path | None:
+    """The installed ``share/<package>`` folder of a ROS package, or None when it is not installed.
+
+    The ament index is asked first (``AMENT_PREFIX_PATH``, a sourced ROS install); else, when the
+    package's Python module is importable (the ROS wheels, a ROS install not sourced), the ``share``
+    folder of the prefix it is installed under; else ``<sys.prefix>/share/<package>``.
+    """
+    if os.environ.get("AMENT_PREFIX_PATH"):
+        try:
+            from ament_index_python.packages import get_package_share_directory
+
+            return Path(get_package_share_directory(package))
+        except Exception:  # PackageNotFoundError, or ament_index_python missing
+            pass
+    candidates: list[Path] = []
     try:
-        return path.read_text(encoding="utf-8")
+        spec = importlib.util.find_spec(package)
+    except (ImportError, ValueError):
+        spec = None
+    if spec is not None and spec.origin:
+        here = Path(spec.origin).resolve().parent
+        candidates += [parent / "share" / package for parent in list(here.parents)[:5]]
+    candidates.append(Path(sys.prefix) / "share" / package)
+    for share in candidates:
+        if (share / "package.xml").is_file() or (share / "msg").is_dir():
+            return share
+    return None
+
+
+def definition_path(type_name: str, msg_dir: Path | None = None) -> Path:
+    """The ``.msg`` file that defines ``type_name``: the installed one, else ``msg_defs/``'s.
+
+    With ``msg_dir`` given, that folder only.
+    """
+    if msg_dir is not None:
+        return _msg_path(type_name, Path(msg_dir))
+    pkg, ns, name = normalize_type(type_name).split("/")
+    share = installed_share_dir(pkg)
+    if share is not None and (share / ns / f"{name}.msg").is_file():
+        return share / ns / f"{name}.msg"
+    return _msg_path(type_name, MSG_DEFS_DIR)
+
+
+@lru_cache(maxsize=None)
+def _read_msg_cached(path: str, type_name: str) -> str:
+    try:
+        with open(path, encoding="utf-8", newline="") as f:  # verbatim: line endings kept
+            return f.read()
     except OSError as err:
         raise BagError(f"no .msg definition for {type_name!r}: cannot read {path} ({err})") from err
 
 
 def msg_text(type_name: str, msg_dir: Path | None = None) -> str:
-    """Return the raw .msg text of ``type_name`` from ``msg_dir`` (default ``msg_defs/``)."""
-    return _read_msg_cached(normalize_type(type_name), str(msg_dir or MSG_DEFS_DIR))
+    """Return the raw .msg text of ``type_name`` (see :func:`definition_path` for where it comes from)."""
+    type_name = normalize_type(type_name)
+    return _read_msg_cached(str(definition_path(type_name, msg_dir)), type_name)
 
 
 def _dependencies(text: str, package: str) -> list[str]:
@@ -203,10 +258,38 @@ def type_description(type_name: str, msg_dir: Path | None = None) -> dict:
     }
 
 
-def type_hash(type_name: str, msg_dir: Path | None = None) -> str:
-    """Return the ``RIHS01_<sha256>`` type description hash of ``type_name`` (REP-2011)."""
+def installed_type_hash(type_name: str) -> str | None:
+    """The RIHS01 hash rosidl generated for ``type_name`` (``share/<pkg>/msg/<Type>.json``), or None."""
+    pkg, ns, name = normalize_type(type_name).split("/")
+    share = installed_share_dir(pkg)
+    if share is None:
+        return None
+    try:
+        with open(share / ns / f"{name}.json", encoding="utf-8") as f:
+            hashes = json.load(f).get("type_hashes", [])
+    except (OSError, ValueError, AttributeError):
+        return None
+    wanted = normalize_type(type_name)
+    return next((h.get("hash_string") for h in hashes if isinstance(h, dict) and h.get("type_name") == wanted), None)
+
+
+def computed_type_hash(type_name: str, msg_dir: Path | None = None) -> str:
+    """The ``RIHS01_<sha256>`` hash of ``type_name`` computed from its .msg text (REP-2011)."""
     text = json.dumps(type_description(type_name, msg_dir))
     return "RIHS01_" + hashlib.sha256(text.encode("utf-8")).hexdigest()
+
+
+def type_hash(type_name: str, msg_dir: Path | None = None) -> str:
+    """Return the ``RIHS01_<sha256>`` type description hash of ``type_name`` (REP-2011).
+
+    The installed package's generated hash when there is one (and ``msg_dir`` is not given), else
+    the hash computed from the definition text.
+    """
+    if msg_dir is None:
+        installed = installed_type_hash(type_name)
+        if installed:
+            return installed
+    return computed_type_hash(type_name, msg_dir)
 
 
 FLOAT32_MULTI_ARRAY = "std_msgs/msg/Float32MultiArray"

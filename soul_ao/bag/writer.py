@@ -1,7 +1,8 @@
 """A rosbag2-compatible MCAP bag writer, laid out as ``ros2 bag record -s mcap`` lays it out.
 
 Bag ``B/`` holds ``B_0.mcap`` (``B_1.mcap``... when split by size or duration) and ``metadata.yaml``
-(version 9). Each MCAP file has profile ``ros2``, ``ros2msg`` schemas built from ``msg_defs/``,
+(version 9). Each MCAP file has profile ``ros2``, ``ros2msg`` schemas built from the installed ``.msg``
+files (``msg_defs/`` without ROS, see :mod:`soul_ao.bag.schemas`),
 ``cdr`` channels with ``offered_qos_profiles`` and ``topic_type_hash`` metadata, and at close a
 metadata record ``rosbag2`` holding the serialized bag metadata, as rosbag2's MCAP plugin writes it.
 Messages are written as the raw CDR bytes given (never re-encoded); log time is the receive time and
@@ -235,7 +236,7 @@ class BagWriter:
         chunk_size: MCAP chunk size in bytes (a killed writer loses at most the last chunk).
         ros_distro: value of ``ros_distro`` in the metadata.
         custom_data: string key/values stored as ``custom_data``.
-        msg_dir: folder of ``.msg`` definitions (default ``msg_defs/``).
+        msg_dir: folder of ``.msg`` definitions (default: the installed ones, else ``msg_defs/``).
 
     Raises:
         BagError: the path exists, or cannot be created or written.
@@ -315,8 +316,8 @@ class BagWriter:
             type_name: ``pkg/msg/Type``.
             qos_profiles: offered QoS list (dicts as :func:`qos_profile` makes, or a YAML string);
                 default one reliable keep-last-10 profile.
-            type_hash: RIHS01 hash; default computed from ``msg_defs/``.
-            definition: ``ros2msg`` schema text; default built from ``msg_defs/``.
+            type_hash: RIHS01 hash; default the installed one, else computed (:func:`schemas.type_hash`).
+            definition: ``ros2msg`` schema text; default built from the installed ``.msg`` files.
 
         Raises:
             BagError: the topic exists with another type, or its definition cannot be found.
