@@ -1,9 +1,14 @@
-"""Shared fixtures: a calibration cache per test session, the default configuration."""
+"""Shared fixtures: a calibration cache per test session, the default configuration, and the cleanup of
+the Fast DDS shared-memory files that node processes killed by the tests leave in /dev/shm."""
 
 from __future__ import annotations
 
+import os
+import time
+
 import pytest
 
+from shm_cleanup import ShmTracker
 from soul_ao.config import load_config
 from soul_ao.physics.calibration import CalibrationCache
 from soul_ao.threads import limit_blas_threads
@@ -20,3 +25,33 @@ def cache(tmp_path_factory) -> CalibrationCache:
 @pytest.fixture(scope="session")
 def default_config():
     return load_config()
+
+
+@pytest.fixture(scope="session", autouse=True)
+def fastdds_shm_tracker():
+    """Watch the shm files that processes started by the tests hold; at the end remove what dead ones left.
+
+    Only files seen held by a descendant of this pytest process are ever removed, and only once all
+    their holders have died and no process holds their lock (see ``shm_cleanup``).
+    """
+    if not os.path.isdir("/dev/shm") or not os.path.isdir("/proc/self/fd"):
+        yield None
+        return
+    tracker = ShmTracker().start()
+    yield tracker
+    tracker.stop()
+    deadline = time.monotonic() + 5.0  # processes killed at the very end may still be exiting
+    while True:
+        tracker.clean()
+        if not tracker.pending() or time.monotonic() > deadline:
+            break
+        time.sleep(0.2)
+
+
+@pytest.fixture(autouse=True)
+def _clean_fastdds_shm_after_test(fastdds_shm_tracker):
+    """After each test, remove the shm files of the processes it started that have died (SIGKILL)."""
+    yield
+    if fastdds_shm_tracker is not None and fastdds_shm_tracker.pending():
+        fastdds_shm_tracker.sample()
+        fastdds_shm_tracker.clean()
