@@ -32,3 +32,7 @@ def test_empty_bag_passes_doctor(tmp_path: Path) -> None:
         w.add_topic("/soul/strehl")
     summary, errors = doctor(bag / "empty_0.mcap")
     assert summary["errors"] == 0 and not errors, errors
+    with BagWriter(tmp_path / "bare"):  # not even a topic
+        pass
+    summary, errors = doctor(tmp_path / "bare" / "bare_0.mcap")
+    assert summary["errors"] == 0 and not errors, errors

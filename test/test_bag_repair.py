@@ -270,3 +270,19 @@ def test_repair_memory_stays_bounded(tmp_path: Path) -> None:
     assert grown < 25e6, f"repair of a {size / 1e6:.0f} MB bag grew peak RSS by {grown / 1e6:.0f} MB"
     with Reader(bag) as r:
         assert 21_500 < r.message_count < 22_000
+
+
+def test_channels_of_a_lost_first_chunk_come_from_the_summary(tmp_path: Path) -> None:
+    """The first chunk holds the schema and channel records: when it is corrupt, the summary's copies serve."""
+    bag = tmp_path / "first"
+    written = _make_bag(bag)
+    f0 = bag / "first_0.mcap"
+    offset, length, held = _chunk_contents(f0, 0)
+    with open(f0, "r+b") as f:
+        f.seek(offset + length // 2)
+        f.write(b"\x00" * 4096)
+    report = repair_bag(bag)
+    assert report.messages_per_topic == {t: written[t] - len(held[t]) for t in written}, str(report)
+    assert report.files[0].orphan_messages == 0
+    assert _rosbags_counts(bag) == report.messages_per_topic
+    assert_doctor_clean(bag)

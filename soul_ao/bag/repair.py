@@ -306,6 +306,8 @@ class _FileScan:
             self._size = os.fstat(f.fileno()).st_size
             if f.read(8) != MAGIC:
                 raise BagError(f"{self.path} is not an MCAP file (no MCAP magic at its start)")
+            # the summary's schemas and channels first: they stand in for those of a lost chunk
+            yield from self._summary_definitions()
             pos = 8
             in_data = True
             last_chunk_lost: LostBlock | None = None
@@ -385,6 +387,28 @@ class _FileScan:
         self._f = None
         if self.header is None:
             raise BagError(f"{self.path} is not an MCAP file (no readable MCAP header record)")
+
+    def _summary_definitions(self) -> list[Any]:
+        """Schema and Channel records of the summary section, when the file ends with a valid footer."""
+        footer_at = self._size - 37
+        if footer_at < 8:
+            return []
+        tail = self._read_at(footer_at, 37)
+        if tail[-8:] != MAGIC or tail[0] != Opcode.FOOTER or _U64.unpack_from(tail, 1)[0] != 20:
+            return []
+        pos = _U64.unpack_from(tail, 9)[0]  # summary_start
+        found: list[Any] = []
+        while 8 <= pos and pos + 9 <= footer_at:
+            opcode, length = _RECORD_HEAD.unpack(self._read_at(pos, 9))
+            if pos + 9 + length > footer_at:
+                break
+            if opcode in (Opcode.SCHEMA, Opcode.CHANNEL):
+                try:
+                    found.append(_parse(opcode, self._read_at(pos + 9, length)))
+                except Exception:
+                    pass
+            pos += 9 + length
+        return found
 
     def _chunk_records(self, body: bytes) -> list[Any]:
         chunk = Chunk.read(ReadDataStream(BytesIO(body)))

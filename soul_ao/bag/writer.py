@@ -68,6 +68,9 @@ class McapOut:
             compression=self._compression,
             index_types=INDEX_TYPES if chunked else IndexType.METADATA,
             use_chunking=chunked,
+            # an empty group would still get a summary offset (doctor: SUMMARY_OFFSET_WITHOUT_GROUP)
+            repeat_schemas=chunked or bool(self._schemas),
+            repeat_channels=chunked or bool(self._channels),
         )
         writer.start(profile=self._profile, library=self._library)
         return writer
