@@ -57,6 +57,9 @@ _U32 = struct.Struct("<I")
 _U64 = struct.Struct("<Q")
 _MESSAGE_HEAD = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time
 _KNOWN_OPCODES = frozenset(int(op) for op in Opcode)
+_SUMMARY_OPCODES = frozenset(int(op) for op in (
+    Opcode.SCHEMA, Opcode.CHANNEL, Opcode.STATISTICS, Opcode.CHUNK_INDEX, Opcode.ATTACHMENT_INDEX,
+    Opcode.METADATA_INDEX, Opcode.SUMMARY_OFFSET, Opcode.FOOTER))
 _MAX_UNCOMPRESSED = 1 << 31  # a chunk claiming more than 2 GiB uncompressed is corrupt
 _SCAN_BLOCK = 4 << 20
 _RESYNC_OPCODES = re.compile(rb"[\x02\x06\x0c\x0f]")
@@ -242,6 +245,7 @@ class _FileScan:
         self.header: Header | None = None
         self.compression = ""
         self.footer = False
+        self.records_seen = 0  # schemas, channels, messages and metadata read from the data section
         self.lost: list[LostBlock] = []
         self._f: Any = None
         self._size = 0
@@ -277,8 +281,12 @@ class _FileScan:
                 return False
             rest = self._read_at(offset + 13 + name_len, 4)
             return len(rest) == 4 and _U32.unpack_from(rest)[0] == length - 8 - name_len
-        if opcode == Opcode.DATA_END:
-            return length == 4
+        if opcode == Opcode.DATA_END:  # a weak pattern: the summary (or footer) must follow
+            after = self._read_at(offset + 13, 9)
+            if length != 4 or len(after) < 9:
+                return False
+            nxt, nxt_len = _RECORD_HEAD.unpack(after)
+            return nxt in _SUMMARY_OPCODES and nxt_len <= self._size - offset - 22
         if opcode == Opcode.FOOTER:
             return length == 20 and self._read_at(offset + 29, 8) == MAGIC
         return False
@@ -353,6 +361,7 @@ class _FileScan:
                             pass
                         yield last_chunk_lost
                     else:
+                        self.records_seen += len(records)
                         yield from records
                 elif opcode == Opcode.MESSAGE_INDEX:
                     if last_chunk_lost is not None:
@@ -372,6 +381,7 @@ class _FileScan:
                         if isinstance(record, Header):
                             self.header = record
                         else:
+                            self.records_seen += 1
                             yield record
                 elif opcode == Opcode.DATA_END:
                     in_data = False
@@ -385,7 +395,7 @@ class _FileScan:
                     last_chunk_lost = None
                 pos = record_end
         self._f = None
-        if self.header is None:
+        if self.header is None and not self.records_seen:
             raise BagError(f"{self.path} is not an MCAP file (no readable MCAP header record)")
 
     def _summary_definitions(self) -> list[Any]:
