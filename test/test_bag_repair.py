@@ -18,7 +18,7 @@ from mcap.stream_reader import StreamReader, breakup_chunk
 from rosbags.rosbag2 import Reader
 
 from bag_validate import assert_doctor_clean
-from soul_ao.bag.cdr import decode_frame, encode_frame
+from soul_ao.bag.cdr import decode_frames, encode_frame
 from soul_ao.bag.reader import read_arrays
 from soul_ao.bag.repair import repair_bag
 from soul_ao.bag.writer import BagWriter
@@ -139,7 +139,7 @@ def _chunk_contents(mcap_file: Path, index: int) -> tuple[int, int, dict[str, li
     for rec in breakup_chunk(chunk):
         if hasattr(rec, "channel_id") and hasattr(rec, "data"):
             topic = summary.channels[rec.channel_id].topic
-            frame = decode_frame(rec.data).frame if topic in TOPICS else None
+            frame = decode_frames(rec.data).frame if topic in TOPICS else None
             held.setdefault(topic, []).append(frame)
     return ci.chunk_start_offset, ci.chunk_length, held
 
@@ -285,4 +285,37 @@ def test_channels_of_a_lost_first_chunk_come_from_the_summary(tmp_path: Path) ->
     assert report.messages_per_topic == {t: written[t] - len(held[t]) for t in written}, str(report)
     assert report.files[0].orphan_messages == 0
     assert _rosbags_counts(bag) == report.messages_per_topic
+    assert_doctor_clean(bag)
+
+
+def test_lost_frames_of_telemetry_batches(tmp_path: Path) -> None:
+    """A batch message holds frames k..k+n-1: the lost frame range counts every frame of the lost batches."""
+    from soul_ao.frame_messages import encode_cdr
+
+    bag = tmp_path / "batch"
+    rng = np.random.default_rng(2)
+    with BagWriter(bag, chunk_size=32_768) as w:
+        w.add_topic("/soul/modal_measurement")
+        for b in range(400):  # batches of 10 frames of 64 modes
+            data = encode_cdr(10 * b, rng.normal(size=(10, 64)).astype(np.float32), ["modes"], batch=True)
+            w.write("/soul/modal_measurement", data, 10**18 + b * 10_000_000)
+    f0 = bag / "batch_0.mcap"
+    with open(f0, "rb") as f:
+        n_chunks = len(make_reader(f).get_summary().chunk_indexes)
+    offset, length, _ = _chunk_contents(f0, n_chunks // 2)
+    with open(f0, "rb") as f:
+        f.seek(offset)
+        chunk = next(iter(StreamReader(f, skip_magic=True, emit_chunks=True).records))
+    lost_frames = sorted(k for rec in breakup_chunk(chunk) if hasattr(rec, "data") and hasattr(rec, "channel_id")
+                         for k in range(decode_frames(rec.data).frame,
+                                        decode_frames(rec.data).frame + decode_frames(rec.data).array.shape[0]))
+    with open(f0, "r+b") as f:
+        f.seek(offset + length // 2)
+        f.write(b"\xaa" * 4096)
+    report = repair_bag(bag)
+    (block,) = report.files[0].lost
+    assert block.frames["/soul/modal_measurement"] == [(lost_frames[0], lost_frames[-1])], str(report)
+    assert len(lost_frames) == 10 * block.messages_per_topic["/soul/modal_measurement"]
+    series = read_arrays(bag, "/soul/modal_measurement")
+    assert series.missing_frames.tolist() == lost_frames
     assert_doctor_clean(bag)

@@ -219,18 +219,28 @@ class RepairReport:
         return "\n".join(lines)
 
 
-def _frame_of(data: bytes) -> int | None:
-    """The frame index of a frame-convention CDR message (``layout.dim[0].label == 'frame=<k>'``), else None."""
-    if len(data) < 16 or _U32.unpack_from(data, 4)[0] == 0:
+def _frames_of(data: bytes) -> tuple[int, int] | None:
+    """(first frame, frame count) of a frame-convention CDR message, else None.
+
+    ``layout.dim[0]`` has label ``frame=<k>`` and size n: the message holds frames k .. k + n - 1
+    (see :mod:`soul_ao.frame_messages`). Only the label and size are read, not the data.
+    """
+    if len(data) < 16 or data[:4] != b"\x00\x01\x00\x00" or _U32.unpack_from(data, 4)[0] == 0:
         return None
     n = _U32.unpack_from(data, 8)[0]
     label = data[12:12 + n - 1] if 0 < n <= 64 else b""
     if not label.startswith(b"frame="):
         return None
     try:
-        return int(label[6:])
+        first = int(label[6:])
     except ValueError:
         return None
+    pos = 12 + n
+    pos += (-(pos - 4)) % 4  # CDR alignment is relative to the payload, after the 4-byte header
+    if pos + 4 > len(data):
+        return None
+    count = _U32.unpack_from(data, pos)[0]
+    return (first, count) if first >= 0 and 0 < count <= 1 << 20 else None
 
 
 class _FileScan:
@@ -651,11 +661,13 @@ class _Repair:
     def _message(self, topic: str, data: bytes) -> None:
         state = self.topics[topic]
         state.count += 1
-        frame = _frame_of(data)
-        if frame is None:
+        frames = _frames_of(data)
+        if frames is None:
             return
-        state.frames.append(frame)
-        state.last_frame = frame if state.last_frame is None else max(state.last_frame, frame)
+        frame, count = frames
+        state.frames.extend(range(frame, frame + count))
+        last = frame + count - 1
+        state.last_frame = last if state.last_frame is None else max(state.last_frame, last)
         if self._open_losses:
             for block in self._open_losses:
                 if topic in block._before:

@@ -5,7 +5,7 @@ of the installed ROS packages (found through the ament index when ``AMENT_PREFIX
 beside the importable Python package, as the ROS wheels install them), embedded verbatim, upstream
 comments included. Without ROS installed, ``msg_defs/`` holds verbatim copies of the Kilted files of
 the types soul_ao records. (soul_ao's frame convention for ``Float32MultiArray`` is documented in
-:mod:`soul_ao.bag.cdr`, not in the schema text.)
+:mod:`soul_ao.frame_messages`, not in the schema text.)
 
 The schema text follows rosbag2's ``LocalMessageDefinitionSource``: the root ``.msg`` text, then for
 each dependency (depth first, dependencies of one type in sorted order, each type once) a newline, a
