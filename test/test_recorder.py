@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 import yaml
 
+from bag_validate import assert_doctor_clean
 from soul_ao.nodes.ros_env import unique_domain_id
 from test_recorder_support import (
     FAKE_TOPICS,
@@ -64,6 +65,7 @@ def test_metadata_has_rosbag2_fields(live_bag) -> None:
     bag, _ = live_bag
     info = yaml.safe_load((bag / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
     assert info["version"] == 9 and info["storage_identifier"] == "mcap"
+    assert_doctor_clean(bag)                     # an independent validator: 0 errors in every file
     assert info["relative_file_paths"] == [f"{bag.name}_0.mcap"]
     assert {"duration", "starting_time", "message_count", "files", "custom_data", "ros_distro",
             "compression_format", "compression_mode"} <= set(info)
@@ -142,6 +144,7 @@ def test_sigkill_leaves_repairable_bag_losing_at_most_last_chunk(tmp_path: Path)
         published = int(line.split()[1])
     assert not (bag / "metadata.yaml").exists()
     assert cli(["bag", "repair", str(bag)]) == 0
+    assert_doctor_clean(bag)
     files = sorted(p.name for p in bag.glob("*.mcap"))
     assert len(files) >= 2, files  # split by size (512 kB) while recording
     for name, (shape, _) in FAKE_TOPICS.items():

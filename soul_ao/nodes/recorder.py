@@ -19,8 +19,8 @@ also a ROS parameter of the same name (``output``, ``include``, ``exclude``, ``m
 - QoS: keep-last ``qos_depth`` (default 10,000, 10 s at 1 kHz), reliable unless every publisher is
   best-effort, transient-local when every publisher is (so a late recorder still gets the loop
   topics' last frames). The publishers' offered QoS are stored in the channel metadata.
-- Types: any type whose definition is in ``msg_defs/`` or in rosbags' Kilted typestore and whose
-  Python message class imports; any other type is skipped with a warning naming topic and type.
+- Types: any type whose definition is in the installed ROS ``.msg`` files (``msg_defs/`` without
+  ROS) or in rosbags' Kilted typestore and whose Python message class imports; any other type is skipped with a warning naming topic and type.
 - At stop (SIGINT, SIGTERM, ``stop_after``) the bag is finished (summary, ``metadata.yaml``) and a
   report is printed per topic: messages recorded and, for frame-convention topics, frames published
   (last - first + 1 of the frame index), missing and repeated frames. The report is also stored in
@@ -181,7 +181,8 @@ def qos_to_dict(qos: Any) -> dict[str, Any]:
 def type_support(type_name: str) -> tuple[type, str, str | None]:
     """(message class, ros2msg definition, RIHS01 hash or None) of ``type_name``.
 
-    The definition comes from ``msg_defs/`` first, else from rosbags' Kilted typestore.
+    The definition comes from the installed .msg files (``msg_defs/`` without ROS) first, else from
+    rosbags' Kilted typestore.
 
     Raises:
         BagError: no definition, or no importable Python class, for the type.
@@ -203,7 +204,7 @@ def type_support(type_name: str) -> tuple[type, str, str | None]:
         text, _ = store.generate_msgdef(type_name, ros_version=2)
         digest = store.hash_rihs01(type_name)
     except Exception as err:  # rosbags raises its own errors for unknown types
-        raise BagError(f"type {type_name}: no definition in msg_defs/ nor in rosbags' typestore ({err})") from err
+        raise BagError(f"type {type_name}: no .msg definition installed nor in msg_defs/, nor in rosbags' typestore ({err})") from err
     return cls, text, digest
 
 
