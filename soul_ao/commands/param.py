@@ -1,13 +1,23 @@
 """``soul-ao param get|set|load|list NODE ...``: a node's parameters through the standard services.
 
 Works like ``ros2 param``: ``soul-ao param set controller gain_scale 0.5`` (the value is YAML:
-``[0.4, 0.4]``, ``true``, ``commissioning``); a refused change prints the node's reason (exit 1).
+``[0.4, 0.4]``, ``true``, ``commissioning``; for a floating-point parameter ``nan``, ``inf`` and
+``1e-3`` are numbers). Exit codes: 0 done; 1 the node refused the change (its reason printed);
+2 a parameter the node does not have (the ones it has are listed), a value of the wrong type (said
+in words), or no such node within ``--timeout``.
+
+While ``soul-ao up`` runs (same namespace and ROS domain) the call goes through its gateway, a client
+that the nodes have discovered already (~0.1 s a call); else this process talks to the node itself
+and first waits to be discovered (0.1-3 s; see :mod:`soul_ao.nodes.param_client`).
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import sys
+import time
+from typing import Any, TextIO
 
 import yaml
 
@@ -18,6 +28,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--namespace", default="/soul", help="namespace of a relative node name (default /soul)")
     parser.add_argument("--domain-id", type=int, default=None, help="ROS_DOMAIN_ID (default: the environment's)")
     parser.add_argument("--timeout", type=float, default=10.0, help="seconds to wait for the node (default 10)")
+    parser.add_argument("--direct", action="store_true",
+                        help="talk to the node from this process even where soul-ao up's gateway runs")
+    parser.add_argument("--timing", action="store_true", help="print where the call's time went (on stderr)")
     actions = parser.add_subparsers(dest="action", required=True)
     get = actions.add_parser("get", help="print parameter values")
     get.add_argument("node")
@@ -33,37 +46,71 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     lst.add_argument("node")
 
 
-def _coerce(value, current):
-    """Make ints floats where the node holds a double (or double array)."""
-    if isinstance(current, float) and isinstance(value, int) and not isinstance(value, bool):
-        return float(value)
-    if isinstance(current, list) and current and isinstance(current[0], float) and isinstance(value, list):
-        return [float(v) if isinstance(v, int) and not isinstance(v, bool) else v for v in value]
-    return value
+def parse_value(text: str) -> Any:
+    """A command-line value as YAML (``0.5``, ``[0.4, 0.4]``, ``true``); text that is not YAML stays text."""
+    try:
+        return yaml.safe_load(text)
+    except yaml.YAMLError:
+        return text
+
+
+def request_of(args: argparse.Namespace) -> dict[str, Any]:
+    """The call as a JSON-able request (what the gateway of ``soul-ao up`` takes)."""
+    request: dict[str, Any] = {"action": args.action, "node": args.node, "timeout": args.timeout}
+    if args.action == "get":
+        request["names"] = list(args.names)
+    elif args.action == "set":
+        request["name"], request["value"] = args.name, args.value
+    elif args.action == "load":
+        request["file"] = os.path.abspath(args.file)
+    return request
+
+
+def run_request(client: Any, request: dict[str, Any], out: TextIO, err: TextIO) -> int:
+    """Run one request with ``client`` (a ParamClient), printing to ``out``/``err``; the exit code."""
+    from soul_ao.nodes.param_client import parameters_for_node
+
+    action = request["action"]
+    if action == "get":
+        for name, value in client.get(request["names"]).items():
+            print(f"{name}: {'(declared, no value)' if value is None else value}", file=out)
+        return 0
+    if action == "list":
+        print("\n".join(client.list()), file=out)
+        return 0
+    if action == "set":
+        values = {request["name"]: parse_value(request["value"])}
+    else:
+        values = parameters_for_node(request["file"], client.target)
+    status = 0
+    for name, ok, reason in client.set(values):
+        if ok:
+            print(f"set {name}: accepted (applied at the next frame; see loop_events)", file=out)
+        else:
+            print(f"set {name}: REFUSED by {client.target}: {reason}", file=err)
+            status = 1
+    return status
 
 
 def main(args: argparse.Namespace) -> int:
-    from soul_ao.nodes.param_client import ParamClient, parameters_for_node
+    from soul_ao.nodes.param_client import ParamClient, ask_gateway
 
-    with ParamClient(args.node, namespace=args.namespace, domain_id=args.domain_id, timeout_s=args.timeout) as client:
-        if args.action == "get":
-            for name, value in client.get(args.names).items():
-                print(f"{name}: {value}")
-            return 0
-        if args.action == "list":
-            print("\n".join(client.list()))
-            return 0
-        if args.action == "set":
-            values = {args.name: yaml.safe_load(args.value)}
-        else:
-            values = parameters_for_node(args.file, client.target)
-        current = client.get(list(values))
-        values = {k: _coerce(v, current[k]) for k, v in values.items()}
-        status = 0
-        for name, ok, reason in client.set(values):
-            if ok:
-                print(f"set {name}: accepted (applied at the next frame; see loop_events)")
-            else:
-                print(f"set {name}: REFUSED: {reason}", file=sys.stderr)
-                status = 1
-        return status
+    t0 = time.perf_counter()
+    request = request_of(args)
+    if not args.direct:
+        answer = ask_gateway(request, namespace=args.namespace, domain_id=args.domain_id, timeout_s=args.timeout)
+        if answer is not None:
+            sys.stdout.write(answer.get("out", ""))
+            sys.stderr.write(answer.get("err", ""))
+            if args.timing:
+                print(f"param: {time.perf_counter() - t0:.3f} s in all, through soul-ao up's gateway", file=sys.stderr)
+            return int(answer.get("rc", 2))
+    client = ParamClient(args.node, namespace=args.namespace, domain_id=args.domain_id, timeout_s=args.timeout)
+    try:
+        return run_request(client, request, sys.stdout, sys.stderr)
+    finally:
+        client.close()
+        if args.timing:
+            t = client.timings
+            print(f"param: {time.perf_counter() - t0:.3f} s in all, direct: start {t.get('start', 0):.3f} s, "
+                  f"discovery of {client.target} {t.get('discovery', float('nan')):.3f} s", file=sys.stderr)
