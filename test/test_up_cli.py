@@ -55,31 +55,73 @@ def test_up_runs_n_frames_and_leaves_nothing_running(env, tmp_path):
                           capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stdout + done.stderr
     assert "done: 300 frames" in done.stdout
+    assert "calibration: interaction loaded from the cache" in done.stderr          # built by the fixture
+    assert "not in the cache" not in done.stderr
     pids = [int(p) for p in re.findall(r"\(pid (\d+)\)", done.stderr)]
     assert len(pids) == 4 and not any(alive(p) for p in pids)
 
 
-def test_param_set_is_refused_with_its_reason_then_applied_and_sigterm_stops_everything(env, tmp_path):
+def read_until(stream, pattern: str, timeout_s: float) -> list[str]:
+    """Lines of ``stream`` up to the first that matches ``pattern`` (AssertionError after ``timeout_s``)."""
+    lines: list[str] = []
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        line = stream.readline()
+        if not line:
+            break
+        lines.append(line)
+        if re.search(pattern, line):
+            return lines
+    raise AssertionError(f"no line matching {pattern!r} within {timeout_s} s in:\n{''.join(lines)}")
+
+
+def param(env, *args: str, timeout: float = 60) -> subprocess.CompletedProcess:
+    return subprocess.run(soul_ao("param", *args), env=env, capture_output=True, text=True, timeout=timeout)
+
+
+def test_param_through_up_names_unknown_and_mistyped_parameters_and_up_prints_each_event_and_a_summary_on_sigint(
+        env, tmp_path):
     up = subprocess.Popen(soul_ao("up", "--period", "0.5", *overrides()), env=env, cwd=tmp_path,
                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
     try:
-        deadline = time.monotonic() + 90
-        line = ""
-        while time.monotonic() < deadline and not line.startswith("frame"):
-            line = up.stdout.readline()
-        assert line.startswith("frame"), "soul-ao up showed no loop state"
-        refused = subprocess.run(soul_ao("param", "set", "controller", "gain_scale", "-1.0"), env=env,
-                                 capture_output=True, text=True, timeout=60)
+        header = read_until(up.stdout, r"^frame\s+\d+\s+\d+ frames/s", 90)
+        assert header[0].startswith("soul-ao up: profile commissioning (gain 0.4, 120 modes controlled of 150)")
+        assert any("/soul/controller: started" in line for line in header)
+        # unknown parameter: named, the node's parameters listed, exit 2 (get and set)
+        for args in (("get", "controller", "nosuch"), ("set", "controller", "nosuch", "1"),
+                     ("--direct", "get", "controller", "nosuch")):
+            got = param(env, *args)
+            assert got.returncode == 2, (args, got.stdout, got.stderr)
+            assert "node /soul/controller has no parameter 'nosuch'" in got.stderr
+            assert re.search(r"its parameters are: .*\bgain_scale\b.*\bloop_closed\b", got.stderr), got.stderr
+            assert "Traceback" not in got.stderr
+        # wrong type: said in words, exit 2, nothing sent
+        got = param(env, "set", "controller", "gain_scale", "abc")
+        assert got.returncode == 2 and ("parameter 'gain_scale' of node /soul/controller takes a floating-point "
+                                        "number (double); got 'abc' (a string)") in got.stderr, got.stderr
+        # nan is a number for a double parameter: the node's own check refuses it (exit 1, its reason)
+        got = param(env, "set", "controller", "gain_scale", "nan")
+        assert got.returncode == 1 and "gain_scale" in got.stderr and "Wrong parameter type" not in got.stderr
+        refused = param(env, "set", "controller", "gain_scale", "-1.0")
         assert refused.returncode == 1 and "gain_scale" in refused.stdout + refused.stderr
-        accepted = subprocess.run(soul_ao("param", "set", "controller", "gain_scale", "0.5"), env=env,
-                                  capture_output=True, text=True, timeout=60)
+        accepted = param(env, "--timing", "set", "controller", "gain_scale", "0.5")
         assert accepted.returncode == 0, accepted.stdout + accepted.stderr
-        got = subprocess.run(soul_ao("param", "get", "controller", "gain_scale"), env=env,
-                             capture_output=True, text=True, timeout=60)
+        assert "through soul-ao up's gateway" in accepted.stderr
+        got = param(env, "get", "controller", "gain_scale")
         assert got.returncode == 0 and "0.5" in got.stdout, got.stdout + got.stderr
-    finally:
-        up.send_signal(signal.SIGTERM)
+        # the change is printed by up as it takes effect: node, frame, what changed
+        [line] = [x for x in read_until(up.stdout, r"parameters took effect", 30) if "took effect" in x]
+        assert re.match(r"frame\s+\d+\s+/soul/controller: parameters took effect: gain_scale = 0\.5$", line.rstrip())
+        up.send_signal(signal.SIGINT)
         out, err = up.communicate(timeout=60)
+    finally:
+        if up.poll() is None:
+            up.send_signal(signal.SIGTERM)
+            out, err = up.communicate(timeout=60)
     assert up.returncode == 0, err
+    assert re.search(r"^stopped by SIGINT: \d+ frames in [0-9.]+ s since start", out, re.M), out
+    assert re.search(r"^  missed \d+, late \d+ frames \(lockstep\)", out, re.M), out
+    assert re.search(r"^  events: parameters x1, started x4$", out, re.M), out
+    assert err.count("waiting for the first frame") <= 1
     pids = [int(p) for p in re.findall(r"\(pid (\d+)\)", err)]
     assert len(pids) == 4 and not any(alive(p) for p in pids)

@@ -1,9 +1,20 @@
 """``soul-ao up``: the whole loop as four node processes, its state printed while it runs.
 
-Builds (or loads) the calibration first so the nodes start fast, starts ``turbulence_source``,
-``wfs_camera``, ``controller`` and ``asm`` (and the recorder with ``--record``), prints frame rate,
-residual and SR estimate once a second, and stops every node cleanly on Ctrl-C or SIGTERM (or after
-``--frames N``). A node that dies is named, and the others are stopped: nothing is left running.
+Builds (or loads) the calibration first so the nodes start fast (saying which: the cache used, or the
+progress of a first calibration), starts ``turbulence_source``, ``wfs_camera``, ``controller`` and
+``asm`` (and the recorder with ``--record``), and prints:
+
+- a header with the run's configuration (profile, rate, WFS model, band, seeing, magnitude);
+- one status line a second: frame, frame rate, residual, SR, the missed and late frame counts;
+- each ``loop_events`` entry as it comes (which node, at which frame, what changed);
+- a warning in plain words when real time is not held (missed + late frames above 0.1 % over the
+  last 5 s), with the rate reached against the rate asked and what to do;
+- an end-of-run summary, after ``--frames N`` as after Ctrl-C/SIGINT or SIGTERM, with the recorder's
+  report when recording.
+
+It stops every node cleanly (or after ``--frames N``). A node that dies is named, and the others are
+stopped: nothing is left running. While it runs, ``soul-ao param`` calls go through its gateway
+(a client the nodes have discovered already: ~0.1 s a call instead of 0.1-3 s).
 """
 
 from __future__ import annotations
@@ -12,13 +23,38 @@ import argparse
 import signal
 import sys
 import time
+from collections import deque
+from contextlib import contextmanager
+from typing import Any, Iterator, Mapping, Sequence, TextIO
 
 from soul_ao.commands.common import add_config_arguments, config_from_args
 
 HELP = "run the loop as ROS 2 nodes (one process each) and show its state; Ctrl-C stops all"
 
+COUNTERS_HELP = """\
+counters in the status line and the warnings (summed over the nodes):
+  missed  frames that never ran before their deadline (real time: a node skipped a frame whose
+          input came too late, to keep up with the loop)
+  late    frames where the WFS measured against a mirror shape older than due (the ASM's
+          positions of frame k - delay had not arrived yet)
+real time is "not held" when missed + late exceed 0.1 % of the frames (and 1 frame) over the last 5 s: lower
+loop.frame_rate_hz (--set loop.frame_rate_hz=...) or use --pacing lockstep (deterministic, as fast
+as the machine allows).
+"""
+
+#: Real time not held: (missed + late) above this fraction of the frames over the window.
+OVERLOAD_FRACTION = 1e-3
+#: Seconds of diagnostics the real-time judgement looks back over.
+OVERLOAD_WINDOW_S = 5.0
+#: ... and at least this many of them (one hiccup in a window is not an overload).
+OVERLOAD_MIN_COUNT = 2
+#: Seconds between two repeats of the same overload warning.
+OVERLOAD_REPEAT_S = 10.0
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.formatter_class = argparse.RawDescriptionHelpFormatter
+    parser.epilog = COUNTERS_HELP
     add_config_arguments(parser)
     parser.add_argument("--frames", type=int, default=0, help="stop after N frames (default: run until Ctrl-C)")
     parser.add_argument("--pacing", choices=("lockstep", "realtime"), default="lockstep",
@@ -33,6 +69,254 @@ class _Stop(Exception):
     pass
 
 
+# --- what is printed ---------------------------------------------------------------------------
+def header(config: Any, args: argparse.Namespace) -> str:
+    """The run's configuration in one line."""
+    c = config
+    return (f"soul-ao up: profile {c.controller.profile} (gain {c.controller.gain:g}, {c.controller.n_controlled} "
+            f"modes controlled of {c.modes.n_modes}), {c.loop.frame_rate_hz:g} Hz, delay {c.loop.delay_frames} "
+            f"frames, WFS {c.wfs.model} {c.wfs.n_subapertures}x{c.wfs.n_subapertures}, band {c.science.band}, "
+            f"seeing {c.atmosphere.seeing_arcsec:g}\", R = {c.guide_star.magnitude_r:g} mag; "
+            f"pacing {args.pacing}, namespace {args.namespace}"
+            + ("" if args.domain_id is None else f", ROS domain {args.domain_id}")
+            + (", recording" if args.record else ""))
+
+
+def _short(value: Any, max_items: int = 6) -> str:
+    """A value for one line: long lists as their length and range."""
+    if isinstance(value, (list, tuple)):
+        if len(value) > max_items:
+            numbers = [v for v in value if isinstance(v, (int, float)) and not isinstance(v, bool)]
+            if len(numbers) == len(value):
+                lo, hi = min(numbers), max(numbers)
+                return f"[{len(value)} values, {lo:g}]" if lo == hi else f"[{len(value)} values, {lo:g}..{hi:g}]"
+            return f"[{len(value)} values]"
+        return "[" + ", ".join(_short(v) for v in value) + "]"
+    if isinstance(value, float):
+        return f"{value:g}"
+    if isinstance(value, dict):
+        return "{" + ", ".join(f"{k}: {_short(v)}" for k, v in value.items()) + "}"
+    return str(value)
+
+
+#: Event names in words (others are printed as their name).
+EVENT_WORDS = {
+    "parameters": "parameters took effect",
+    "parameter_error": "parameter change FAILED",
+    "started": "started",
+    "loop_opened": "LOOP OPENED",
+    "loop_closed": "loop closed",
+    "limits_exceeded": "ASM limits exceeded",
+    "limits_ok": "ASM back within its limits",
+}
+
+
+def format_event(event: Mapping[str, Any]) -> str:
+    """One ``loop_events`` entry as a line: ``frame 1234  /soul/controller: parameters took effect: gain_scale = 0.5``.
+
+    Generic: any event prints its node, frame, name and every other field (``reason``, ``changes``...).
+    """
+    fields = {k: v for k, v in event.items() if k not in ("node", "event", "frame", "stamp_ns")}
+    name = str(event.get("event", "?"))
+    frame = event.get("frame")
+    where = f"frame {frame:>7}" if isinstance(frame, int) else "frame       ?"
+    text = f"{where}  {event.get('node', '?')}: {EVENT_WORDS.get(name, name.replace('_', ' '))}"
+    changes = fields.pop("changes", None)
+    parts = []
+    if isinstance(changes, dict):
+        parts.append(", ".join(f"{k} = {_short(v)}" for k, v in changes.items()))
+    reason = fields.pop("reason", None)
+    parts.extend(f"{k} = {_short(v)}" for k, v in fields.items())
+    if reason is not None:
+        parts.append(f"reason: {reason}")
+    return text + (": " + "; ".join(parts) if parts else "")
+
+
+class RealTimeWatch:
+    """Whether real time is held, from the nodes' ``loop_diagnostics`` (fed in, one dict per node).
+
+    Over the last ``window_s`` seconds: the loop's frames (the slowest node's), the missed and late
+    frames (summed over nodes); real time is not held when missed + late exceed ``fraction`` of the
+    frames (and are at least ``min_count``). :meth:`update` returns a warning (or a recovery note) when there is something to say.
+    """
+
+    def __init__(self, rate_asked_hz: float, *, window_s: float = OVERLOAD_WINDOW_S,
+                 fraction: float = OVERLOAD_FRACTION, repeat_s: float = OVERLOAD_REPEAT_S,
+                 min_count: int = OVERLOAD_MIN_COUNT) -> None:
+        self.rate_asked_hz, self.window_s, self.fraction, self.repeat_s = rate_asked_hz, window_s, fraction, repeat_s
+        self.min_count = min_count
+        self.samples: deque[tuple[float, dict[str, dict[str, Any]]]] = deque()
+        self.overloaded = False
+        self._last_warning = -float("inf")
+
+    def judge(self, now: float) -> dict[str, Any] | None:
+        """Figures over the window: frames, missed, late, rate reached, slowest node; None if too short."""
+        if len(self.samples) < 2:
+            return None
+        t_new, new = self.samples[-1]
+        t_old, old = next(((t, d) for t, d in self.samples if t_new - t <= self.window_s), self.samples[0])
+        if t_new - t_old < min(1.0, self.window_s / 2):
+            return None
+        nodes = [n for n in new if n in old]
+        if not nodes:
+            return None
+
+        def delta(key: str, node: str) -> int:
+            return max(int(new[node].get(key) or 0) - int(old[node].get(key) or 0), 0)
+
+        frames = {n: delta("frames", n) for n in nodes}
+        slowest = min(frames, key=frames.get)
+        dt = t_new - t_old
+        missed = sum(delta("missed", n) for n in nodes)
+        late = sum(delta("late", n) for n in nodes)
+        loop_frames = frames[slowest] + missed if frames[slowest] else max(frames.values())
+        return {"seconds": dt, "frames": loop_frames, "missed": missed, "late": late,
+                "rate_hz": frames[slowest] / dt, "slowest": slowest,
+                "fraction": (missed + late) / max(loop_frames, 1)}
+
+    def update(self, diagnostics: Mapping[str, Mapping[str, Any]], now: float) -> str | None:
+        self.samples.append((now, {n: dict(d) for n, d in diagnostics.items()}))
+        while len(self.samples) > 2 and now - self.samples[1][0] >= self.window_s:
+            self.samples.popleft()
+        j = self.judge(now)
+        if j is None:
+            return None
+        bad = j["missed"] + j["late"] > max(self.fraction * j["frames"], self.min_count - 1)
+        if bad and (not self.overloaded or now - self._last_warning >= self.repeat_s):
+            self.overloaded, self._last_warning = True, now
+            return self.warning(j)
+        if not bad and self.overloaded:
+            self.overloaded = False
+            return (f"real time held again: {j['rate_hz']:.0f} frames/s of the {self.rate_asked_hz:g} asked, "
+                    f"no missed or late frame over the last {j['seconds']:.0f} s")
+        return None
+
+    def warning(self, j: Mapping[str, Any]) -> str:
+        suggestion = max(1, int(j["rate_hz"] * 0.8 // 10 * 10) or int(j["rate_hz"] * 0.8))
+        return (f"REAL TIME NOT HELD: over the last {j['seconds']:.0f} s the loop ran {j['rate_hz']:.0f} frames/s of "
+                f"the {self.rate_asked_hz:g} asked (x{j['rate_hz'] / self.rate_asked_hz:.2f}; slowest node "
+                f"{j['slowest']}), and {j['missed'] + j['late']} of {j['frames']} frames "
+                f"({100 * j['fraction']:.1f} %) were missed or late: missed {j['missed']} = frames that never "
+                f"ran before their deadline, late {j['late']} = the WFS measured against a mirror shape older "
+                f"than due. The loop is not running as SOUL would at this rate. Lower the rate "
+                f"(--set loop.frame_rate_hz={suggestion}) or use --pacing lockstep (deterministic, as fast as "
+                f"this machine allows).")
+
+
+class WaitingLine:
+    """``waiting for the first frame... 12 s`` as one line that updates (a terminal) or is said once."""
+
+    def __init__(self, stream: TextIO = sys.stderr) -> None:
+        self.stream, self.start, self.shown = stream, time.monotonic(), False
+        self.tty = bool(getattr(stream, "isatty", lambda: False)())
+
+    def tick(self, what: str = "waiting for the first frame") -> None:
+        elapsed = time.monotonic() - self.start
+        if self.tty:
+            self.stream.write(f"\r{what}... {elapsed:4.0f} s")
+            self.stream.flush()
+        elif not self.shown:
+            print(f"{what}...", file=self.stream, flush=True)
+        self.shown = True
+
+    def end(self) -> None:
+        if self.tty and self.shown:
+            self.stream.write(f"\rfirst frame after {time.monotonic() - self.start:.0f} s" + " " * 20 + "\n")
+            self.stream.flush()
+        self.shown = False
+        self.tty = False
+
+
+@contextmanager
+def calibration_report(stream: TextIO = sys.stderr) -> Iterator[list[dict[str, Any]]]:
+    """Say, while :meth:`SoulSystem.build` runs, whether the calibration cache is used and how far a first
+    calibration has come (the interaction matrix's modes, with the time left).
+
+    The physics has no progress callback: this wraps, for the duration, ``CalibrationCache.get_or_build``
+    (to tell a cache hit from a build) and the ``interaction_matrix`` that :mod:`soul_ao.system` calls
+    (to count its push-pull measurements). Yields the list of what happened (name, cached, path, seconds).
+    """
+    import soul_ao.system as system
+    from soul_ao.physics.calibration import CalibrationCache
+
+    done: list[dict[str, Any]] = []
+    tty = bool(getattr(stream, "isatty", lambda: False)())
+    original_get, original_interaction = CalibrationCache.get_or_build, system.interaction_matrix
+
+    def get_or_build(self: Any, name: str, description: dict, build: Any, expected: dict) -> Any:
+        t0 = time.perf_counter()
+        built = []
+
+        def counted_build() -> Any:
+            built.append(True)
+            print(f"calibration: {name} not in the cache {self.directory}: computing it "
+                  "(once for this configuration)", file=stream, flush=True)
+            return build()
+
+        arrays = original_get(self, name, description, counted_build, expected)
+        path = self.path(name, self.key(description))
+        entry = {"name": name, "cached": not built, "path": str(path), "seconds": time.perf_counter() - t0}
+        done.append(entry)
+        if built:
+            print(f"calibration: {name} computed in {entry['seconds']:.1f} s, saved to {path}", file=stream, flush=True)
+        else:
+            print(f"calibration: {name} loaded from the cache ({path})", file=stream, flush=True)
+        return arrays
+
+    def interaction_matrix(sense: Any, basis: Any, pupil: Any, amplitude_nm: float) -> Any:
+        total, t0 = 2 * basis.n_modes, time.perf_counter()
+        calls = [0, 0.0]
+
+        def counted(opd: Any) -> Any:
+            out = sense(opd)
+            calls[0] += 1
+            now = time.perf_counter()
+            if calls[0] == total or now - calls[1] >= (0.2 if tty else 10.0):
+                calls[1] = now
+                modes, elapsed = calls[0] // 2, now - t0
+                left = elapsed * (total - calls[0]) / calls[0]
+                text = (f"calibration: interaction matrix, mode {modes}/{basis.n_modes} "
+                        f"({100 * calls[0] / total:.0f} %), {elapsed:.0f} s, ~{left:.0f} s left")
+                stream.write(("\r" + text) if tty else (text + "\n"))
+                if tty and calls[0] == total:
+                    stream.write("\n")
+                stream.flush()
+            return out
+
+        return original_interaction(counted, basis, pupil, amplitude_nm)
+
+    CalibrationCache.get_or_build = get_or_build
+    system.interaction_matrix = interaction_matrix
+    try:
+        yield done
+    finally:
+        CalibrationCache.get_or_build = original_get
+        system.interaction_matrix = original_interaction
+
+
+def summary_lines(*, how: str, frames: int | None, seconds: float, rate_asked_hz: float, pacing: str,
+                  last: tuple[float, float] | None, band: str, diagnostics: Mapping[str, Mapping[str, Any]],
+                  events: Sequence[Mapping[str, Any]]) -> list[str]:
+    """The end-of-run summary (after --frames as after a signal)."""
+    lines = [f"{how}: {frames if frames is not None else 'no'} frames in {seconds:.1f} s since start"
+             + (f" ({frames / seconds:.0f} frames/s, x{frames / seconds / rate_asked_hz:.2f} real time)"
+                if frames and seconds > 0 else "")]
+    if last is not None:
+        lines.append(f"  last residual {last[1]:.1f} nm, SR({band}) {last[0]:.3f}")
+    missed = sum(int(d.get("missed") or 0) for d in diagnostics.values())
+    late = sum(int(d.get("late") or 0) for d in diagnostics.values())
+    refused = sum(int(d.get("refused") or 0) for d in diagnostics.values())
+    errors = sum(int(d.get("publish_errors") or 0) for d in diagnostics.values())
+    lines.append(f"  missed {missed}, late {late} frames ({pacing}); refused messages {refused}, publish errors {errors}")
+    counts: dict[str, int] = {}
+    for e in events:
+        counts[str(e.get("event"))] = counts.get(str(e.get("event")), 0) + 1
+    if counts:
+        lines.append("  events: " + ", ".join(f"{n} x{c}" for n, c in sorted(counts.items())))
+    return lines
+
+
+# --- the command ---------------------------------------------------------------------------------
 def main(args: argparse.Namespace) -> int:
     from soul_ao.nodes.graph import LOOP_NODES, LoopGraph, LoopMonitor
     from soul_ao.system import SoulSystem
@@ -41,30 +325,52 @@ def main(args: argparse.Namespace) -> int:
         print("soul-ao up: error: --frames must be >= 0", file=sys.stderr)
         return 2
     config = config_from_args(args)
-    print(f"calibration (WFS model {config.wfs.model}; cached after the first run)...", file=sys.stderr)
-    SoulSystem.build(config)
+    print(header(config, args), flush=True)
+    with calibration_report():
+        SoulSystem.build(config)
+
+    stop_signal: list[str] = []
 
     def on_signal(signum: int, frame: object) -> None:
+        if stop_signal:                          # a second signal while stopping: let the stop finish
+            return
+        stop_signal.append(signal.Signals(signum).name)
         raise _Stop(signal.Signals(signum).name)
 
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     graph = LoopGraph(args.config, args.overrides, namespace=args.namespace, pacing=args.pacing,
                       domain_id=args.domain_id, with_recorder=args.record, max_frames=args.frames)
-    monitor = None
+    monitor = gateway = None
     status = 0
     started = time.monotonic()
+    how = "stopped"
+    last_values: tuple[float, float] | None = None
+    last_frame_seen: int | None = None
+    rate = config.loop.frame_rate_hz
+    watch = RealTimeWatch(rate)
     try:
         graph.start()
         print(f"started {', '.join(f'{n.name} (pid {n.pid})' for n in graph.nodes)}; "
               f"{args.pacing}, namespace {args.namespace}", file=sys.stderr)
         monitor = LoopMonitor(["strehl"], namespace=args.namespace, domain_id=args.domain_id, keep_values=False)
+        gateway = _start_gateway(args, [n.name for n in graph.nodes])
+        waiting = WaitingLine()
+        printed = 0
         last_frame, last_t = None, time.monotonic()
+        next_status = time.monotonic() + args.period
         while True:
-            time.sleep(args.period)
+            time.sleep(min(0.1, args.period))
+            with monitor._lock:
+                new_events = monitor.events[printed:]
+            printed += len(new_events)
+            if new_events and waiting.shown:
+                waiting.end()
+            for event in new_events:
+                print(format_event(event), flush=True)
             dead = [(n, rc) for n, rc in graph.poll()]
             finished = {n for n, rc in dead if rc == 0}
             if args.frames and finished >= set(LOOP_NODES):       # the recorder is stopped below
-                print(f"done: {args.frames} frames in {time.monotonic() - started:.1f} s")
+                how = "done"
                 break
             failed = [(n, rc) for n, rc in dead if rc != 0 or not args.frames]
             if failed:
@@ -72,31 +378,62 @@ def main(args: argparse.Namespace) -> int:
                     print(f"soul-ao up: node {name} DIED (exit code {rc}); last log lines:\n"
                           + "\n".join(graph.log(name).splitlines()[-5:]), file=sys.stderr)
                 status = 1
+                how = "stopped (a node died)"
                 break
             now = time.monotonic()
+            if now < next_status:
+                continue
+            next_status = now + args.period
             if "strehl" in monitor.last:
+                if waiting.shown:
+                    waiting.end()
                 frame, values = monitor.last["strehl"]
-                rate = 0.0 if last_frame is None else (frame - last_frame) / (now - last_t)
+                last_values, last_frame_seen = (float(values[0]), float(values[1])), frame
+                shown_rate = 0.0 if last_frame is None else (frame - last_frame) / (now - last_t)
                 last_frame, last_t = frame, now
-                diag = monitor.diagnostics
-                missed = sum(d.get("missed", 0) for d in diag.values())
-                late = sum(d.get("late", 0) for d in diag.values())
-                print(f"frame {frame:7d}  {rate:7.0f} frames/s (x{rate / config.loop.frame_rate_hz:.2f} real time)"
+                with monitor._lock:
+                    diag = {n: dict(d) for n, d in monitor.diagnostics.items()}
+                missed = sum(int(d.get("missed") or 0) for d in diag.values())
+                late = sum(int(d.get("late") or 0) for d in diag.values())
+                print(f"frame {frame:7d}  {shown_rate:7.0f} frames/s (x{shown_rate / rate:.2f} real time)"
                       f"  residual {values[1]:7.1f} nm  SR({config.science.band}) {values[0]:.3f}"
                       f"  missed {missed} late {late}", flush=True)
+                note = watch.update(diag, now)
+                if note:
+                    print(note, flush=True)
             else:
-                print("waiting for the first frame...", file=sys.stderr)
+                waiting.tick()
     except _Stop as stop:
+        how = f"stopped by {stop}"
         print(f"soul-ao up: {stop}: stopping the nodes", file=sys.stderr)
     finally:
+        elapsed = time.monotonic() - started
+        diag_final: dict[str, dict[str, Any]] = {}
+        events: list[dict[str, Any]] = []
+        if monitor is not None:
+            if "strehl" in monitor.last:
+                frame, values = monitor.last["strehl"]
+                last_values, last_frame_seen = (float(values[0]), float(values[1])), frame
+            with monitor._lock:
+                diag_final = {n: dict(d) for n, d in monitor.diagnostics.items()}
+                events = list(monitor.events)
+        if gateway is not None:
+            gateway.close()
         if monitor is not None:
             monitor.close()
         codes = graph.stop()
+        frames = args.frames if how == "done" else (None if last_frame_seen is None else last_frame_seen + 1)
+        print("\n".join(summary_lines(how=how, frames=frames, seconds=elapsed, rate_asked_hz=rate,
+                                      pacing=args.pacing, last=last_values, band=config.science.band,
+                                      diagnostics=diag_final, events=events)), flush=True)
         if args.record:
             report = graph.log("recorder").splitlines()
             start = next((i for i, line in enumerate(report) if "recorded" in line and "published" in line), None)
             if start is not None:
-                print("\n".join(report[start:]))
+                print("recorder:\n" + "\n".join(report[start:]), flush=True)
+            else:
+                print("recorder: no report in its log (last lines below)\n"
+                      + "\n".join(report[-5:]), flush=True)
         graph.close()
         for s, handler in old.items():
             signal.signal(s, handler)
@@ -105,3 +442,17 @@ def main(args: argparse.Namespace) -> int:
             print(f"soul-ao up: could not stop {', '.join(left)}", file=sys.stderr)
             status = 1
     return status
+
+
+def _start_gateway(args: argparse.Namespace, nodes: Sequence[str]) -> Any:
+    """The parameter gateway for ``soul-ao param`` (None, with a note, where it cannot start)."""
+    from soul_ao.commands.param import run_request
+    from soul_ao.nodes.param_client import ParamGateway
+
+    try:
+        return ParamGateway(run_request, namespace=args.namespace, domain_id=args.domain_id, nodes=nodes)
+    except OSError as err:
+        print(f"soul-ao up: no parameter gateway ({err}); soul-ao param will talk to the nodes directly",
+              file=sys.stderr)
+        return None
+
