@@ -27,14 +27,15 @@ def _string_cdr(text: str) -> bytes:
     return bytes(store.serialize_cdr(store.types["std_msgs/msg/String"](data=text), "std_msgs/msg/String"))
 
 
-def _write_run(path: Path, force_scale: float, seed: int, skip_strehl: set[int] = frozenset()) -> Path:
+def _write_run(path: Path, force_scale: float, seed: int, skip_strehl: set[int] = frozenset(),
+               n_frames: int = N_FRAMES, first: int = 0) -> Path:
     """A run: white residual modes (sigma 10 nm), commands, forces (0.01 N rms x scale), SR, an event."""
     from rosbags.typesys import Stores, get_typestore
 
     rng = np.random.default_rng(seed)
-    res = rng.normal(0.0, SIGMA_NM, (N_FRAMES, N_MODES)).astype(np.float32)
-    cmd = rng.normal(0.0, 50.0, (N_FRAMES, N_MODES)).astype(np.float32)
-    forces = (rng.normal(0.0, 0.01, (N_FRAMES, 672)) * force_scale).astype(np.float32)
+    res = rng.normal(0.0, SIGMA_NM, (n_frames, N_MODES)).astype(np.float32)
+    cmd = rng.normal(0.0, 50.0, (n_frames, N_MODES)).astype(np.float32)
+    forces = (rng.normal(0.0, 0.01, (n_frames, 672)) * force_scale).astype(np.float32)
     store = get_typestore(Stores.ROS2_KILTED)
     with BagWriter(path) as w:
         for topic in ("modal_measurement", "modal_command", "actuator_forces", "strehl"):
@@ -42,13 +43,14 @@ def _write_run(path: Path, force_scale: float, seed: int, skip_strehl: set[int] 
         text, _ = store.generate_msgdef("std_msgs/msg/String", ros_version=2)
         w.add_topic("/soul/loop_events", "std_msgs/msg/String", definition=text,
                     type_hash=store.hash_rihs01("std_msgs/msg/String"))
-        for k in range(N_FRAMES):
+        for k in range(n_frames):
             t = T0 + k * 1_000_000
-            w.write("/soul/modal_measurement", encode_frame(k, res[k], ["modes"]), t)
-            w.write("/soul/modal_command", encode_frame(k, cmd[k], ["modes"]), t)
-            w.write("/soul/actuator_forces", encode_frame(k, forces[k], ["actuators"]), t)
+            f = first + k
+            w.write("/soul/modal_measurement", encode_frame(f, res[k], ["modes"]), t)
+            w.write("/soul/modal_command", encode_frame(f, cmd[k], ["modes"]), t)
+            w.write("/soul/actuator_forces", encode_frame(f, forces[k], ["actuators"]), t)
             if k not in skip_strehl:
-                w.write("/soul/strehl", encode_frame(k, np.array([0.5 + 1e-4 * k, 100.0]), ["values"]), t)
+                w.write("/soul/strehl", encode_frame(f, np.array([0.5 + 1e-4 * k, 100.0]), ["values"]), t)
             if k == 500:
                 event = {"node": "/soul/controller", "event": "parameters", "frame": 500, "stamp_ns": t,
                          "changes": {"gain": [0.3] * N_MODES}}
@@ -82,10 +84,12 @@ def test_analyze_recovers_known_variance_and_reports(runs, tmp_path: Path, capsy
     # SR from the topic: mean of 0.5 + 1e-4 k over k = 0..1999 = 0.59995
     assert re.search(r"long-exposure SR: 0\.599[89]|long-exposure SR: 0\.6000", out)
     # force power = 672 x (0.01 N)^2 = 0.0672 N^2 within 2 %
-    power = float(re.search(r"power \(mean sum of squares\) ([0-9.e+-]+) N\^2", out).group(1))
+    power = float(re.search(r"power ([0-9.e+-]+) N\^2 \(mean over frames of the sum over the 672 actuators", out).group(1))
     assert power == pytest.approx(672 * 1e-4, rel=0.02)
     # the recorded gain change (loop_events, frame 500) is in the timeline and feeds the theory
-    assert re.search(r"frame 500\s+/soul/controller\s+gain = \[50 values, 0\.3\.\.0\.3\]\s+\[loop_events\]", out)
+    assert re.search(r"frame 500\s+/soul/controller\s+gain = \[50 values, 0\.3\.\.0\.3\]\s+"
+                     r"\[took effect at frame 500 \(the set itself was not recorded\)\]", out)
+    assert "parameter changes during the run: 1\n" in out
     assert "theory for g, f from config+loop_events, last change at frame 500; g 0.3..0.3" in out
     assert "/soul/strehl: none" in out
     assert sorted(p.name for p in plots.iterdir()) == ["force_histogram.png", "modal_rms.png", "residual_psd.png",
@@ -99,9 +103,9 @@ def test_compare_power_difference_sign_and_size(runs, tmp_path: Path, capsys) ->
     # forces of B are 0.9 x A's statistics: power ratio 0.81, i.e. -19 % (sampling: +-0.5 %)
     diff = float(re.search(r"difference ([+-][0-9.]+) % \(leaky vs pure\)", out).group(1))
     assert diff == pytest.approx(-19.0, abs=1.0)
-    assert re.search(r"force power\s+-1[89]\.\d %", out)
-    assert (tmp_path / "modal_rms.png").stat().st_size > 10_000
-    assert (tmp_path / "force_histogram.png").stat().st_size > 10_000
+    assert re.search(r"force power \[N\^2\]\s+\S+\s+\S+\s+-1[89]\.\d %", out)
+    assert (tmp_path / "fig5_6_modal.png").stat().st_size > 10_000
+    assert (tmp_path / "fig7_force_histogram.png").stat().st_size > 10_000
 
 
 def test_gap_reported_and_longest_run_used(runs, capsys) -> None:
@@ -126,3 +130,46 @@ def test_bad_bags_exit_2_naming_them(runs, tmp_path: Path, capsys) -> None:
     assert "has no residual topic /soul/residual_modes" in capsys.readouterr().err
     assert cli(["bag", "info", str(tmp_path / "nothing")]) == 2
     assert "does not exist" in capsys.readouterr().err
+
+
+def test_analyze_takes_several_bags_and_without_one_the_newest_under_bags(runs, tmp_path: Path, capsys,
+                                                                        monkeypatch) -> None:
+    import os
+    import shutil
+
+    a, b = runs
+    assert cli(["analyze", str(a), str(b), "--plots", str(tmp_path / "p")]) == 0
+    out = capsys.readouterr().out
+    assert f"bag {a}: frames 0..1999" in out and f"bag {b}: frames 0..999" in out
+    assert (tmp_path / "p" / a.name / "modal_rms.png").exists() and (tmp_path / "p" / b.name / "rtf.png").exists()
+    bags = tmp_path / "bags"
+    bags.mkdir()
+    old, new = shutil.copytree(b, bags / "soul_old"), shutil.copytree(a, bags / "soul_new")
+    os.utime(old, (1_000_000_000, 1_000_000_000))
+    monkeypatch.chdir(tmp_path)
+    assert cli(["analyze"]) == 0
+    out = capsys.readouterr().out
+    assert out.startswith(f"(no bag given: the newest under bags/, {Path('bags') / 'soul_new'})")
+    assert "frames 0..1999 (2000 used)" in out
+    monkeypatch.chdir(tmp_path / "p")
+    assert cli(["analyze"]) == 2
+    assert "no bag given and no bags/ folder here" in capsys.readouterr().err
+
+
+def test_compare_of_runs_of_different_lengths_uses_the_common_frames_and_fills_every_difference(
+        runs, tmp_path: Path, capsys) -> None:
+    a, _ = runs
+    short = _write_run(tmp_path / "short", 0.9, seed=3, n_frames=1200)
+    assert cli(["compare", str(a), str(short)]) == 0
+    out = capsys.readouterr().out
+    assert "note: A has frames 0..1999, B 0..1199: both are compared over their common frames 0..1199 (1200)" in out
+    assert f"A: {a} (1200 frames, 0..1199)" in out
+    # every row has its difference filled: SR, residual variance, force RMS, force power
+    for row in ("SR (long exposure)", "residual variance [nm^2]", "force RMS [N]", "force power [N^2]"):
+        assert re.search(rf"^{re.escape(row)}\s+\S+\s+\S+\s+[+-]\d+\.\d %$", out, re.M), (row, out)
+    # SR of both from the topic: mean of 0.5 + 1e-4 k over k = 0..1199 = 0.55995 in both: 0.0 %
+    assert re.search(r"^SR \(long exposure\)\s+0\.5(599|600)\s+0\.5(599|600)\s+\+0\.0 %$", out, re.M), out
+    # no frame in common: refused with the reason
+    late = _write_run(tmp_path / "late", 1.0, seed=4, n_frames=300, first=3000)
+    assert cli(["compare", str(a), str(late)]) == 2
+    assert f"{a} (frames 0..1999) and {late} (frames 3000..3299) have no frame in common" in capsys.readouterr().err

@@ -417,18 +417,39 @@ class Comparison:
     long_exposure_strehl_b: float | None
     force_rms_a: float | None
     force_rms_b: float | None
+    force_power_a: float | None = None
+    force_power_b: float | None = None
+    residual_variance_a: float | None = None
+    residual_variance_b: float | None = None
+
+    @property
+    def strehl_diff_percent(self) -> float | None:
+        """SR of B against A in percent (None without both)."""
+        a, b = self.long_exposure_strehl_a, self.long_exposure_strehl_b
+        return None if a is None or b is None or a == 0 else percent_diff(a, b)
+
+    @property
+    def force_rms_diff_percent(self) -> float | None:
+        a, b = self.force_rms_a, self.force_rms_b
+        return None if a is None or b is None or a == 0 else percent_diff(a, b)
 
     def table(self, label_a: str = "A", label_b: str = "B") -> str:
-        """A plain-text table of the comparison."""
+        """A plain-text table of the comparison: each quantity for A and B, and B against A in percent."""
         def fmt(v: float | None, spec: str) -> str:
             return "n/a" if v is None else format(v, spec)
 
+        def pct(v: float | None) -> str:
+            return "n/a" if v is None else f"{v:+.1f} %"
+
         rows = [
-            ("quantity", label_a, label_b, "diff"),
-            ("SR (long exposure)", fmt(self.long_exposure_strehl_a, ".4f"), fmt(self.long_exposure_strehl_b, ".4f"), ""),
-            ("force RMS [N]", fmt(self.force_rms_a, ".4g"), fmt(self.force_rms_b, ".4g"), ""),
-            ("force power", "", "", fmt(self.force_power_diff_percent, "+.1f") + " %"),
-            ("residual variance", "", "", fmt(self.residual_variance_diff_percent, "+.1f") + " %"),
+            ("quantity", label_a, label_b, f"diff ({label_b} vs {label_a})"),
+            ("SR (long exposure)", fmt(self.long_exposure_strehl_a, ".4f"), fmt(self.long_exposure_strehl_b, ".4f"),
+             pct(self.strehl_diff_percent)),
+            ("residual variance [nm^2]", fmt(self.residual_variance_a, ".4g"), fmt(self.residual_variance_b, ".4g"),
+             pct(self.residual_variance_diff_percent)),
+            ("force RMS [N]", fmt(self.force_rms_a, ".4g"), fmt(self.force_rms_b, ".4g"), pct(self.force_rms_diff_percent)),
+            ("force power [N^2]", fmt(self.force_power_a, ".4g"), fmt(self.force_power_b, ".4g"),
+             pct(self.force_power_diff_percent)),
         ]
         widths = [max(len(r[i]) for r in rows) for i in range(4)]
         return "\n".join("  ".join(c.ljust(w) for c, w in zip(r, widths)).rstrip() for r in rows)
@@ -458,4 +479,95 @@ def compare(a: BagSummary, b: BagSummary) -> Comparison:
         long_exposure_strehl_b=b.long_exposure_strehl,
         force_rms_a=rms_a,
         force_rms_b=rms_b,
+        force_power_a=a.force_power,
+        force_power_b=b.force_power,
+        residual_variance_a=float(a.residual_variance_nm2.sum()),
+        residual_variance_b=float(b.residual_variance_nm2.sum()),
     )
+
+
+def common_frame_range(a: BagSummary, b: BagSummary) -> tuple[int, int] | None:
+    """The frames both runs analysed, (first, last) inclusive, or None when they do not overlap."""
+    lo, hi = max(int(a.frames[0]), int(b.frames[0])), min(int(a.frames[-1]), int(b.frames[-1]))
+    return (lo, hi) if hi - lo >= 1 else None
+
+
+def residual_opd_frames(
+    path: str | os.PathLike[str],
+    frames: np.ndarray,
+    *,
+    turbulence_topic: str = "/soul/turbulence_opd",
+    mirror_topic: str = "/soul/mirror_opd",
+    max_frames: int = 200,
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """Residual OPD maps (turbulence minus mirror, nm) of up to ``max_frames`` frames of ``frames``.
+
+    Frames are taken evenly over ``frames`` among those where both maps were recorded (the images may
+    be decimated). Returns (frames used, maps (n, N, N)), or None when the bag lacks either topic.
+    """
+    from soul_ao.bag.cdr import decode_frame
+    from soul_ao.bag.reader import iter_raw, open_bag
+
+    info = open_bag(path)
+    if turbulence_topic not in info.topics or mirror_topic not in info.topics:
+        return None
+    lo, hi = int(frames[0]), int(frames[-1])
+    maps: dict[str, dict[int, np.ndarray]] = {turbulence_topic: {}, mirror_topic: {}}
+    step = max(1, (hi - lo + 1) // (4 * max_frames))         # keep the memory bounded: a coarse pre-selection
+    for topic, _, raw in iter_raw(path, [turbulence_topic, mirror_topic]):
+        msg = decode_frame(raw)
+        if lo <= msg.frame <= hi and (msg.frame - lo) % step == 0:
+            maps[topic].setdefault(msg.frame, msg.array.reshape(msg.array.shape[-2:]))
+    both = np.array(sorted(set(maps[turbulence_topic]) & set(maps[mirror_topic])), np.int64)
+    if both.size == 0:
+        return None
+    if both.size > max_frames:
+        both = both[np.linspace(0, both.size - 1, max_frames).round().astype(int)]
+    stack = np.stack([maps[turbulence_topic][k].astype(np.float64) - maps[mirror_topic][k] for k in both])
+    return both, stack
+
+
+@dataclass
+class LongExposurePSF:
+    """A long-exposure PSF normalised to the diffraction-limited peak (its peak is the SR)."""
+
+    image: np.ndarray
+    pixel_lambda_over_d: float
+    wavelength_nm: float
+    strehl: float
+    n_frames: int
+
+
+def long_exposure_psf(opd_nm: np.ndarray, mask: np.ndarray, wavelength_nm: float, *, pad: int = 2,
+                      half_width_lambda_over_d: float = 12.0) -> LongExposurePSF:
+    """Mean of the short-exposure PSFs of the residual OPD maps ``opd_nm`` (n, N, N) over the pupil ``mask``.
+
+    Sampling ``1/pad`` lambda/D per pixel; the image is cropped to +- ``half_width_lambda_over_d``.
+    """
+    maps = np.asarray(opd_nm, np.float64)
+    if maps.ndim == 2:
+        maps = maps[None]
+    m = np.asarray(mask, bool)
+    if maps.shape[1:] != m.shape:
+        raise ShapeError(f"OPD maps {maps.shape[1:]} and pupil mask {m.shape} differ in shape")
+    n = m.shape[0]
+    size = pad * n
+    reference = np.abs(np.fft.fft2(m.astype(np.complex128), s=(size, size))) ** 2
+    peak = reference.max()
+    acc = np.zeros((size, size))
+    for w in maps:
+        field = np.where(m, np.exp(2j * np.pi * w / wavelength_nm), 0)
+        acc += np.abs(np.fft.fft2(field, s=(size, size))) ** 2
+    psf = np.fft.fftshift(acc / maps.shape[0] / peak)
+    half = min(size // 2, int(round(half_width_lambda_over_d * pad)))
+    c = size // 2
+    image = psf[c - half:c + half + 1, c - half:c + half + 1]
+    return LongExposurePSF(image, 1.0 / pad, wavelength_nm, float(psf.max()), maps.shape[0])
+
+
+def force_densities(a: np.ndarray, b: np.ndarray, bins: int = 100) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Histograms of two runs' forces on common bins, as probability densities (1/N): (edges, density A,
+    density B). Densities, not counts: a run twice as long is not twice as tall."""
+    fa, fb = np.asarray(a, np.float64).ravel(), np.asarray(b, np.float64).ravel()
+    edges = np.histogram_bin_edges(np.concatenate([fa, fb]), bins=bins)
+    return edges, np.histogram(fa, bins=edges, density=True)[0], np.histogram(fb, bins=edges, density=True)[0]

@@ -161,3 +161,92 @@ def controller_state(
         raise BagError("no controller gain/forgetting factor recorded and none given (use --config/--profile)")
     n = min(gain.size, ff.size)
     return ControllerState(gain[:n] * scale, ff[:n], "+".join(sorted(sources)), last_frame, last_time)
+
+
+#: Parameters every rclpy node declares for ROS itself (not the loop's).
+ROS_INTERNAL_PARAMETERS = ("use_sim_time", "start_type_description_service")
+
+
+@dataclass(frozen=True)
+class RunChange:
+    """A parameter change made during the run: when it was set and the frame it took effect at.
+
+    Attributes:
+        node, name, value: what changed.
+        set_time_ns: log time of the ``/parameter_events`` change (the set), or None if not recorded.
+        effect_time_ns: log time of the ``loop_events`` entry (the frame boundary), or None.
+        frame: loop frame at which it took effect, or None (not a loop parameter, or not recorded).
+    """
+
+    node: str
+    name: str
+    value: Any
+    set_time_ns: int | None
+    effect_time_ns: int | None
+    frame: int | None
+
+    @property
+    def time_ns(self) -> int:
+        return self.set_time_ns if self.set_time_ns is not None else int(self.effect_time_ns or 0)
+
+    def value_summary(self) -> str:
+        return ParameterChange(0, self.node, self.name, self.value, self.frame, "").value_summary()
+
+
+def _same(a: Any, b: Any) -> bool:
+    try:
+        return bool(np.array_equal(np.asarray(a, dtype=object), np.asarray(b, dtype=object))) or a == b
+    except Exception:  # noqa: BLE001 - unlike values
+        return False
+
+
+def split_timeline(timeline: list[ParameterChange]) -> tuple[list[ParameterChange], list[RunChange]]:
+    """(starting values, changes during the run) of a timeline.
+
+    Starting values: the declarations (``parameter_events:new``), ROS-internal parameters
+    (:data:`ROS_INTERNAL_PARAMETERS`) left out. Changes: each ``/parameter_events`` change paired with
+    the ``loop_events`` entry of the same node, name and value that followed it (the frame it took
+    effect at); a loop_events entry without a recorded set, or a set never applied, stands alone.
+    """
+    starting = [c for c in timeline if c.source == "parameter_events:new" and c.name not in ROS_INTERNAL_PARAMETERS]
+    sets = [c for c in timeline if c.source == "parameter_events:changed"]
+    effects = [c for c in timeline if c.source == "loop_events"]
+    used: set[int] = set()
+    changes: list[RunChange] = []
+    for e in effects:
+        match = None
+        for i, s in enumerate(sets):
+            if i in used or s.time_ns > e.time_ns or s.name != e.name:
+                continue
+            if s.node.rstrip("/") == e.node.rstrip("/") and _same(s.value, e.value):
+                match = i
+        if match is not None:
+            used.add(match)
+            s = sets[match]
+            changes.append(RunChange(e.node, e.name, e.value, s.time_ns, e.time_ns, e.frame))
+        else:
+            changes.append(RunChange(e.node, e.name, e.value, None, e.time_ns, e.frame))
+    for i, s in enumerate(sets):
+        if i not in used:
+            changes.append(RunChange(s.node, s.name, s.value, s.time_ns, None, None))
+    changes.sort(key=lambda c: c.time_ns)
+    return starting, changes
+
+
+def read_loop_events(path: str | os.PathLike[str]) -> list[dict[str, Any]]:
+    """Every ``loop_events`` entry of the bag (any event type), in log-time order."""
+    from soul_ao.bag.cdr import decode_message
+    from soul_ao.bag.reader import iter_raw, open_bag
+
+    info = open_bag(path)
+    topics = [t for t in info.topics if t.endswith("/loop_events")]
+    out: list[tuple[int, dict[str, Any]]] = []
+    for topic, log_ns, raw in iter_raw(path, topics) if topics else ():
+        try:
+            event = json.loads(decode_message(raw, info.topics[topic].type_name).data)
+        except (ValueError, AttributeError):
+            continue
+        if isinstance(event, dict):
+            out.append((int(log_ns), event))
+    out.sort(key=lambda x: x[0])
+    return [e for _, e in out]

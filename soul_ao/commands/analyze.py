@@ -1,12 +1,16 @@
-"""``soul-ao analyze BAG``: the AO figures of one recorded run (rosbags only, no ROS needed).
+"""``soul-ao analyze [BAG ...]``: the AO figures of recorded runs (rosbags only, no ROS needed).
+
+Several bags are analysed one after the other; with none, the newest bag under ``bags/``.
 
 Prints, from the frame-aligned topics of ``<ns>`` (default ``/soul``): the residual variance per mode
 group (SOUL's 30/70/100/300), the residual PSD summary (median and peak frequency), the POL
 turbulence per group (residual + delayed modal command), the measured rejection |RTF|^2 beside the
 theory for the (g, f) in use (from ``loop_events`` / ``/parameter_events`` if recorded, else from the
 configuration given with ``--config``/``--set``/``--profile``), the SR over time and its long-exposure
-value, the ASM force histogram and power, the parameter-change timeline and the frame gaps.
-``--plots DIR`` writes PNGs (modal RMS, PSD, RTF, SR, forces).
+value, the ASM force histogram and power, the parameters (starting values, then the changes made during
+the run with the frame each took effect at) and the frame gaps. ``--plots DIR`` writes PNGs (modal
+RMS, PSD, RTF, SR, forces, long-exposure PSF when the OPD maps are recorded), each titled with the
+run (bag, profile, band, rate, seeing, magnitude); with several bags, in ``DIR/<bag name>/``.
 """
 
 from __future__ import annotations
@@ -38,10 +42,12 @@ def add_bag_analysis_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--last-frame", type=int, help="analyse frames <= this one")
     parser.add_argument("--nperseg", type=int, default=256, help="Welch segment length [frames]")
     parser.add_argument("--plots", metavar="DIR", help="write PNG plots into DIR")
+    parser.add_argument("--log-counts", action="store_true", help="force histograms on a log count axis")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("bag", help="bag directory")
+    parser.add_argument("bags", nargs="*", metavar="BAG",
+                        help="bag directories (default: the newest under bags/)")
     add_bag_analysis_arguments(parser)
     parser.add_argument("--profile", help="gain profile for the theory when none is recorded "
                                           "(default: configuration's controller.profile)")
@@ -92,8 +98,11 @@ def print_analysis(path: str, args: argparse.Namespace) -> int:
 
     s, config = summarize(path, args)
     n_modes = s.residual_variance_nm2.size
+    timeline = read_parameter_timeline(path)
+    info, where = run_info(path, s, config, timeline, args)
     print(f"bag {path}: frames {s.frames[0]}..{s.frames[-1]} ({s.frames.size} used), frame rate {s.frame_rate_hz:g} Hz, "
           f"delay {s.delay_frames} frames, {n_modes} modes")
+    print(f"run: {info.describe()} ({where})")
     # -- residual and POL per group
     print("\nmodal residual (variance in nm^2, rms in nm) per mode group:")
     print(f"  {'modes':>9}  {'res var':>12}  {'res rms':>9}  {'POL var':>12}  {'POL rms':>9}  {'med f Hz':>8}  {'peak f Hz':>9}")
@@ -108,7 +117,6 @@ def print_analysis(path: str, args: argparse.Namespace) -> int:
     total = float(s.residual_variance_nm2.sum())
     print(f"  {'all':>9}  {total:12.4g}  {np.sqrt(total):9.4g}")
     # -- parameters and RTF theory
-    timeline = read_parameter_timeline(path)
     theory = None
     if s.rtf2 is not None:
         g0, f0 = config_gains(config, args.__dict__.get("profile"), n_modes)
@@ -148,19 +156,15 @@ def print_analysis(path: str, args: argparse.Namespace) -> int:
     if s.forces is not None:
         counts, edges = np.histogram(s.forces.ravel(), bins=10)
         p = np.percentile(s.forces, [1, 50, 99])
-        print(f"\nASM forces: power (mean sum of squares) {s.force_power:.6g} N^2, rms {np.sqrt(np.mean(s.forces ** 2)):.4g} N, "
-              f"percentiles 1/50/99 %: {p[0]:.4g} / {p[1]:.4g} / {p[2]:.4g} N")
+        print(f"\nASM forces: power {s.force_power:.6g} N^2 (mean over frames of the sum over the {s.forces.shape[1]} "
+              f"actuators of force^2: proportional to the voice coils' electric power), rms "
+              f"{np.sqrt(np.mean(s.forces ** 2)):.4g} N, percentiles 1/50/99 %: {p[0]:.4g} / {p[1]:.4g} / {p[2]:.4g} N, "
+              f"force limit {config.asm.force_limit_n:g} N")
         peak = counts.max()
         for c, lo, hi in zip(counts, edges[:-1], edges[1:]):
             print(f"  {lo:+10.4g} .. {hi:+10.4g} N  {c:9d}  {'#' * int(round(40 * c / peak))}")
-    # -- parameter timeline
-    print(f"\nparameter changes: {len(timeline)}")
-    t0 = timeline[0].time_ns if timeline else 0
-    for c in timeline[:50]:
-        fr = "" if c.frame is None else f"frame {c.frame}"
-        print(f"  {(c.time_ns - t0) / 1e9:9.3f} s  {fr:>12}  {c.node}  {c.name} = {c.value_summary()}  [{c.source}]")
-    if len(timeline) > 50:
-        print(f"  ... {len(timeline) - 50} more")
+    # -- parameters: starting values, then the changes made during the run
+    print_parameters(timeline)
     # -- gaps
     print("\nframe gaps:")
     for topic, missing in sorted(s.gaps.items()):
@@ -169,11 +173,78 @@ def print_analysis(path: str, args: argparse.Namespace) -> int:
         else:
             print(f"  {topic}: none")
     if args.plots:
-        write_plots(s, theory, Path(args.plots))
+        out = Path(args.plots)
+        if len(getattr(args, "bags", None) or []) > 1:
+            out = out / Path(path).name
+        write_plots(s, theory, out, info, config, path=path, log_counts=args.log_counts, args=args)
     return 0
 
 
-def write_plots(s, theory, out: Path) -> None:
+def print_parameters(timeline) -> None:
+    """The starting values (per node, one line each) and the changes made during the run."""
+    from soul_ao.bag.events import ROS_INTERNAL_PARAMETERS, split_timeline
+
+    starting, changes = split_timeline(timeline)
+    print(f"\nparameters at the start (as declared; ROS-internal {', '.join(ROS_INTERNAL_PARAMETERS)} left out):")
+    if not starting:
+        print("  none recorded (the recorder started after the nodes declared them)")
+    by_node: dict[str, list] = {}
+    for c in starting:
+        by_node.setdefault(c.node, []).append(c)
+    for node, values in by_node.items():
+        text = ", ".join(f"{c.name} = {'(not set)' if c.value is None else c.value_summary()}" for c in values)
+        print(f"  {node}: {text}")
+    print(f"\nparameter changes during the run: {len(changes)}")
+    t0 = timeline[0].time_ns if timeline else 0
+    for c in changes[:50]:
+        fr = "" if c.frame is None else f"frame {c.frame}"
+        how = ("set, took effect at " + fr) if c.set_time_ns is not None and c.frame is not None else \
+            ("took effect at " + fr + " (the set itself was not recorded)") if c.frame is not None else \
+            "set (no loop_events entry: not a frame-synchronous parameter, or not applied)"
+        print(f"  {(c.time_ns - t0) / 1e9:9.3f} s  {fr:>12}  {c.node}  {c.name} = {c.value_summary()}  [{how}]")
+    if len(changes) > 50:
+        print(f"  ... {len(changes) - 50} more")
+
+
+def _recorded_start(timeline, node_suffix: str, name: str, kinds=(str,)):
+    """The value a node declared for ``name`` at start-up (recorded in /parameter_events), else None."""
+    for c in timeline:
+        if c.source == "parameter_events:new" and c.name == name and c.node.rstrip("/").endswith(node_suffix) \
+                and isinstance(c.value, kinds) and not isinstance(c.value, bool):
+            return c.value
+    return None
+
+
+def run_info(path: str, s, config, timeline, args: argparse.Namespace):
+    """(RunInfo of the run, where its values came from, in words).
+
+    The bag records the nodes' live parameters when the recorder saw them declared (profile,
+    magnitude, force limit); the rest (seeing, band) comes from the configuration given to analyze.
+    """
+    from soul_ao.bag.plots import RunInfo
+
+    profile = _recorded_start(timeline, "controller", "profile")
+    magnitude = _recorded_start(timeline, "wfs_camera", "magnitude_r", (int, float))
+    limit = _recorded_start(timeline, "asm", "force_limit_n", (int, float))
+    changed = sorted({c.name for c in timeline if c.source != "parameter_events:new"} & {"profile", "magnitude_r"})
+    band = config.science.band
+    info = RunInfo(name=Path(path).name, profile=(profile or config.controller.profile)
+                   + (" (changed during the run)" if "profile" in changed else ""),
+                   band=band, frame_rate_hz=s.frame_rate_hz, seeing_arcsec=config.atmosphere.seeing_arcsec,
+                   magnitude_r=float(magnitude if magnitude is not None else config.guide_star.magnitude_r),
+                   frames=(int(s.frames[0]), int(s.frames[-1])),
+                   force_limit_n=float(limit if limit is not None else config.asm.force_limit_n),
+                   wavelength_nm=args.wavelength or BAND_NM.get(band, 1650.0))
+    from_bag = [n for n, v in (("profile", profile), ("magnitude", magnitude), ("force limit", limit)) if v is not None]
+    from_config = [n for n, v in (("profile", profile), ("magnitude", magnitude), ("force limit", limit)) if v is None]
+    where = (f"{', '.join(from_bag)} from the bag; " if from_bag else "") + \
+        f"{', '.join(['rate', 'band', 'seeing', *from_config])} from the configuration given to analyze " \
+        "(--config/--set/--frame-rate: the bag does not record them)"
+    return info, where
+
+
+def write_plots(s, theory, out: Path, info=None, config=None, *, path: str | None = None, log_counts: bool = False,
+                args: argparse.Namespace | None = None) -> None:
     from soul_ao.bag import plots
     from soul_ao.errors import BagError
 
@@ -181,15 +252,69 @@ def write_plots(s, theory, out: Path) -> None:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as err:
         raise BagError(f"cannot create plot directory {out}: {err.strerror or err}") from err
-    written = [plots.plot_modal_rms({"run": s}, out / "modal_rms.png"), plots.plot_psd(s, out / "residual_psd.png")]
+    label = info.name if info is not None else "run"
+    limit = info.force_limit_n if info is not None else None
+    written = [plots.plot_modal_rms({label: s}, out / "modal_rms.png", infos={label: info} if info else None),
+               plots.plot_psd(s, out / "residual_psd.png", info=info)]
     if s.rtf2 is not None:
-        written.append(plots.plot_rtf(s, theory, out / "rtf.png"))
+        written.append(plots.plot_rtf(s, theory, out / "rtf.png", info=info))
     if s.strehl is not None:
-        written.append(plots.plot_strehl(s, out / "strehl.png"))
+        written.append(plots.plot_strehl(s, out / "strehl.png", info=info))
     if s.forces is not None:
-        written.append(plots.plot_forces(s, out / "force_histogram.png"))
+        written.append(plots.plot_forces(s, out / "force_histogram.png", log_counts=log_counts, force_limit_n=limit,
+                                         info=info))
+    if path is not None and config is not None and args is not None:
+        psf = run_psf(path, s, config, args, info)
+        if psf is not None:
+            written.append(plots.plot_psfs({label: psf}, out / "psf.png", infos=[info]))
     print("\nplots: " + ", ".join(str(p) for p in written))
 
 
+def run_psf(path: str, s, config, args: argparse.Namespace, info):
+    """The long-exposure PSF at the science wavelength from the recorded OPD maps, or None without them."""
+    from soul_ao.bag.analysis import long_exposure_psf, residual_opd_frames
+
+    ns = args.namespace.rstrip("/")
+    got = residual_opd_frames(path, s.frames, turbulence_topic=f"{ns}/turbulence_opd", mirror_topic=f"{ns}/mirror_opd")
+    if got is None:
+        return None
+    _, maps = got
+    mask = _pupil_mask(config, maps)
+    return long_exposure_psf(maps, mask, info.wavelength_nm if info else 1650.0)
+
+
+def _pupil_mask(config, maps: np.ndarray) -> np.ndarray:
+    """The configuration's pupil if it has the maps' shape, else where the maps are not all zero."""
+    try:
+        from soul_ao.system import make_pupil
+        mask = make_pupil(config).mask
+        if mask.shape == maps.shape[1:]:
+            return mask
+    except Exception:  # noqa: BLE001 - fall back on the data
+        pass
+    return np.any(maps != 0, axis=0)
+
+
+def newest_bag(root: Path = Path("bags")) -> Path:
+    """The most recently modified bag directory (one holding metadata.yaml or an .mcap) under ``root``."""
+    from soul_ao.errors import BagError
+
+    if not root.is_dir():
+        raise BagError(f"no bag given and no {root}/ folder here ({Path.cwd()}): name a bag, e.g. "
+                       "soul-ao analyze bags/soul_20250101_120000")
+    bags = [d for d in root.iterdir() if d.is_dir() and ((d / "metadata.yaml").exists() or any(d.glob("*.mcap")))]
+    if not bags:
+        raise BagError(f"no bag under {root}/: record one with soul-ao up --record")
+    return max(bags, key=lambda d: (d.stat().st_mtime, d.name))
+
+
 def main(args: argparse.Namespace) -> int:
-    return print_analysis(args.bag, args)
+    bags = list(args.bags) or [str(newest_bag())]
+    if not args.bags:
+        print(f"(no bag given: the newest under bags/, {bags[0]})")
+    status = 0
+    for i, bag in enumerate(bags):
+        if i:
+            print("\n" + "=" * 100 + "\n")
+        status = max(status, print_analysis(bag, args))
+    return status
