@@ -125,3 +125,23 @@ def test_param_through_up_names_unknown_and_mistyped_parameters_and_up_prints_ea
     assert err.count("waiting for the first frame") <= 1
     pids = [int(p) for p in re.findall(r"\(pid (\d+)\)", err)]
     assert len(pids) == 4 and not any(alive(p) for p in pids)
+
+
+def test_sigint_while_recording_prints_the_summary_and_the_recorders_report(env, tmp_path):
+    up = subprocess.Popen(soul_ao("up", "--record", "--period", "0.5", *overrides()), env=env, cwd=tmp_path,
+                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        read_until(up.stdout, r"^frame\s+\d+\s+\d+ frames/s", 90)
+        read_until(up.stdout, r"^frame\s+\d+\s+\d+ frames/s", 30)           # a second status line: frames recorded
+        up.send_signal(signal.SIGINT)
+        out, err = up.communicate(timeout=90)
+    finally:
+        if up.poll() is None:
+            up.send_signal(signal.SIGTERM)
+            out, err = up.communicate(timeout=60)
+    assert up.returncode == 0, err
+    assert re.search(r"^stopped by SIGINT: \d+ frames in [0-9.]+ s since start", out, re.M), out
+    report = out[out.index("\nrecorder:\n"):]
+    assert re.search(r"^topic\s+recorded\s+published\s+missing", report, re.M), report
+    assert re.search(r"^/soul/strehl\s+[1-9]\d*\s", report, re.M), report
+    assert len(list((tmp_path / "bags").glob("soul_*/metadata.yaml"))) == 1

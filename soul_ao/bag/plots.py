@@ -192,14 +192,14 @@ def plot_strehl(s: BagSummary, path: str | os.PathLike[str], *, info: RunInfo | 
     skip = max(int(s.delay_frames) - int(s.frames[0]), 0)
     ax.plot(s.frames[skip:], s.strehl[skip:], lw=0.7, label=f"SR per frame ({s.strehl_source})")
     ax.axhline(float(s.long_exposure_strehl or 0.0), color="k", ls="--", label=f"long exposure {s.long_exposure_strehl:.3f}")
-    note = f"frames < {s.delay_frames}: flat mirror, before the first correction, not drawn" if skip else ""
+    note = f"frames < {s.delay_frames} (flat mirror, before the first correction) not drawn" if skip else ""
     settle = skip + 20 * max(int(s.delay_frames), 1)                  # the loop closing: a transient
     if s.strehl.size > 2 * settle:
         lo, hi = float(np.min(s.strehl[settle:])), float(np.max(s.strehl[settle:]))
         if float(np.min(s.strehl[skip:])) < lo - 0.5 * (hi - lo):
             ax.set_ylim(max(lo - 0.5 * (hi - lo), 0.0), min(hi + 0.3 * (hi - lo), 1.0))
-            note += ("; " if note else "") + "the loop's closing transient runs below the axis"
-    ax.set_xlabel("frame" + (f"\n({note})" if note else ""))
+            note += ("\n" if note else "") + "the loop's closing transient runs below the axis"
+    ax.set_xlabel("frame" + (f"\n{note}" if note else ""), fontsize=9)
     where = band or (info.band if info else None)
     wl = wavelength_nm or (info.wavelength_nm if info else None)
     ax.set_ylabel("Strehl ratio" + (f" in {where}" if where else "") + (f" ({wl:g} nm)" if wl else ""))
@@ -240,7 +240,8 @@ def plot_psfs(psfs: Mapping[str, LongExposurePSF], path: str | os.PathLike[str],
                           extent=(-half, half, -half, half))
         ax.set_title(f"{label}: SR {p.strehl:.3f} at {p.wavelength_nm:g} nm\n({p.n_frames} frames averaged)", fontsize=9)
         ax.set_xlabel("x [lambda/D]")
-        ax.set_ylabel("y [lambda/D]")
+        if ax is axes[0][0]:
+            ax.set_ylabel("y [lambda/D]")
     fig.colorbar(image, ax=axes[0].tolist(), label="log10 PSF / diffraction-limited peak", shrink=0.85)
     runs = [i.describe() for i in infos if i is not None]
     fig.suptitle("long-exposure PSFs" + ("\n" + "\n".join(runs) if runs else ""), fontsize=9)
