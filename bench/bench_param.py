@@ -1,6 +1,7 @@
 """Benchmark of ``soul-ao param``: wall time of one call as a user makes it (a new process).
 
 Usage: python bench/bench_param.py [--calls 10] [--rate 50] [--pacing realtime] [--set key=value ...]
+       [--baseline DIR]   (also time the soul_ao found in DIR, e.g. an older checkout: git archive)
 
 Starts a small loop graph (20x20, 150 modes, fast WFS) in its own ROS domain, waits for its first
 frames, then times ``soul-ao param get controller gain_scale`` run as a subprocess (Python start-up
@@ -38,11 +39,12 @@ SMALL = ("wfs.n_subapertures=20", "wfs.pupil_separation_subap=24", "wfs.detector
          "modes.n_modes=150", "controller.n_controlled=120")
 
 
-def time_calls(env: dict[str, str], calls: int, extra: list[str]) -> tuple[list[float], list[float]]:
+def time_calls(env: dict[str, str], calls: int, extra: list[str], options: tuple[str, ...] = ("--timing",)
+               ) -> tuple[list[float], list[float]]:
     walls, discovery = [], []
     for _ in range(calls):
         t0 = time.perf_counter()
-        done = subprocess.run([sys.executable, "-m", "soul_ao.cli", "param", "--timing", *extra,
+        done = subprocess.run([sys.executable, "-m", "soul_ao.cli", "param", *options, *extra,
                                "get", "controller", "gain_scale"], env=env, capture_output=True, text=True, timeout=60)
         walls.append(time.perf_counter() - t0)
         if done.returncode != 0 or "gain_scale" not in done.stdout:
@@ -68,6 +70,7 @@ def main() -> None:
     parser.add_argument("--rate", type=float, default=50.0, help="loop rate in real time [Hz]")
     parser.add_argument("--pacing", default="realtime", choices=("realtime", "lockstep"))
     parser.add_argument("--set", dest="overrides", action="append", default=[])
+    parser.add_argument("--baseline", metavar="DIR", help="also time the soul_ao package found in DIR (PYTHONPATH)")
     args = parser.parse_args()
     overrides = [*SMALL, f"loop.frame_rate_hz={args.rate:g}", *args.overrides]
     domain = unique_domain_id(301)
@@ -81,6 +84,8 @@ def main() -> None:
                 raise SystemExit("the graph did not start:\n" + graph.log("wfs_camera")[-2000:])
             print(f"graph: {args.pacing} at {args.rate:g} Hz (lockstep: as fast as it can), ROS domain {domain}, "
                   f"{os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.2f}")
+            if args.baseline:
+                show("baseline", *time_calls({**env, "PYTHONPATH": os.path.abspath(args.baseline)}, args.calls, [], ()))
             show("direct", *time_calls(env, args.calls, ["--direct"]))
             with ParamGateway(run_request, domain_id=domain, nodes=[n.name for n in graph.nodes]):
                 time.sleep(3.0)                      # up's gateway is discovered while the loop starts

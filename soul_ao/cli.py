@@ -28,11 +28,15 @@ VERBS = {
 }
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(only: str | None = None) -> argparse.ArgumentParser:
+    """The command-line parser; with ``only``, of that verb alone (its module the only one imported:
+    ``soul-ao param`` then starts in ~0.1 s instead of importing every verb's dependencies)."""
     parser = argparse.ArgumentParser(prog="soul-ao", description="soul_ao: an emulator of SOUL, the LBT's AO system")
     parser.add_argument("-v", "--verbose", action="store_true", help="log progress (calibration, limits)")
     verbs = parser.add_subparsers(dest="verb", required=True)
     for verb, module_name in VERBS.items():
+        if only is not None and verb != only:
+            continue
         try:
             module = importlib.import_module(f"soul_ao.commands.{module_name}")
         except ModuleNotFoundError as err:
@@ -45,8 +49,18 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _verb_of(argv: Sequence[str]) -> str | None:
+    """The verb of a command line when it is a known one (``-v`` may come before it), else None."""
+    for arg in argv:
+        if arg in ("-v", "--verbose"):
+            continue
+        return arg if arg in VERBS else None
+    return None
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    argv = list(sys.argv[1:] if argv is None else argv)
+    args = build_parser(_verb_of(argv)).parse_args(argv)
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
                         format="%(levelname)s %(name)s: %(message)s")
     try:
