@@ -6,6 +6,7 @@ from __future__ import annotations
 import io
 
 import numpy as np
+import pytest
 
 from soul_ao.commands.up import (RealTimeWatch, WaitingLine, calibration_report, format_event,
                                  summary_lines)
@@ -60,9 +61,9 @@ def test_overload_is_said_in_words_with_the_rate_reached_and_what_to_do():
     assert "REAL TIME NOT HELD" in note
     # said at the first judgement (1 s of diagnostics), then repeated only every 10 s
     assert "over the last 1 s the loop ran 800 frames/s of the 1000 asked (x0.80" in note
-    assert "slowest node /soul/asm" in note
-    assert "230 of 1000 frames (23.0 %) were missed or late" in note
-    assert "missed 200 = frames that never ran before their deadline" in note
+    assert "the slowest node, /soul/asm, processed that many" in note
+    assert "/soul/asm missed or was late on 200 of the 1000 frames due (20.0 %)" in note
+    assert "Over all nodes: missed 200 = frames that never ran before their deadline" in note
     assert "late 30 = the WFS measured against a mirror shape older than due" in note
     assert "--set loop.frame_rate_hz=640" in note and "--pacing lockstep" in note
 
@@ -97,6 +98,7 @@ def test_waiting_line_is_said_once_when_not_a_terminal():
     w = WaitingLine(out)
     for _ in range(12):
         w.tick()
+        w.interrupt()
     w.end()
     assert out.getvalue() == "waiting for the first frame...\n"
 
@@ -111,9 +113,11 @@ def test_waiting_line_updates_in_place_on_a_terminal():
     w = WaitingLine(out)
     for _ in range(3):
         w.tick()
+    w.interrupt()                 # event lines come: the waiting line goes on below them
+    w.tick()
     w.end()
     text = out.getvalue()
-    assert text.count("\rwaiting for the first frame...") == 3 and text.count("\n") == 1
+    assert text.count("\rwaiting for the first frame...") == 4 and text.count("\n") == 2
 
 
 SMALL = ["wfs.n_subapertures=10", "wfs.pupil_separation_subap=12", "wfs.detector_pixels=30",
@@ -143,3 +147,41 @@ def test_calibration_report_shows_progress_then_says_the_cache_is_used(tmp_path,
     from soul_ao.physics.calibration import CalibrationCache, interaction_matrix
     assert system.interaction_matrix is interaction_matrix
     assert CalibrationCache.get_or_build.__qualname__ == "CalibrationCache.get_or_build"
+
+
+def test_counters_of_several_nodes_on_the_same_frames_are_not_counted_twice_and_a_slow_loop_is_said():
+    watch = RealTimeWatch(1000.0)
+    notes = []
+    for i in range(4):            # controller and ASM both skip the same 100 frames a second
+        d = {n: {"frames": 900 * i, "missed": 100 * i, "late": 0} for n in ("/soul/controller", "/soul/asm")}
+        d["/soul/turbulence_source"] = {"frames": 1000 * i, "missed": 0, "late": 0}
+        notes += [n for n in [watch.update(d, float(i))] if n]
+    assert len(notes) == 1 and "missed or was late on 100 of the 1000 frames due (10.0 %)" in notes[0]
+    # no counter moves, but the whole loop runs at 70 % of the rate asked: not real time either
+    slow = RealTimeWatch(1000.0)
+    said = [n for i in range(4) for n in [slow.update({"/soul/asm": {"frames": 700 * i, "missed": 0, "late": 0}},
+                                                      float(i))] if n]
+    assert len(said) == 1 and "the loop ran 700 frames/s of the 1000 asked (x0.70" in said[0]
+    lockstep = RealTimeWatch(1000.0, check_rate=False)      # lock-step: as fast as it can, no rate asked
+    assert not any(lockstep.update({"/soul/asm": {"frames": 700 * i}}, float(i)) for i in range(4))
+
+
+def test_the_start_up_second_is_not_judged():
+    watch = RealTimeWatch(100.0)
+    # first diagnostics: the node started 0.4 s into its 1 s period (40 frames, "40 Hz"), then 100 Hz
+    seq = [{"frames": 0, "rate_hz": 0.0}, {"frames": 40, "rate_hz": 40.0}, {"frames": 140, "rate_hz": 100.0},
+           {"frames": 240, "rate_hz": 100.0}, {"frames": 340, "rate_hz": 100.0}]
+    assert not any(watch.update({"/soul/asm": {**d, "missed": 0, "late": 0}}, float(i)) for i, d in enumerate(seq))
+
+
+def test_the_rate_reached_is_the_nodes_own_figure_when_they_report_it():
+    watch = RealTimeWatch(250.0)
+    said = []
+    for i in range(6):            # stale frame counters (a node's diagnostics 1 s old) but its own rate: 249.5 Hz
+        frames = 250 * max(i - (i % 2), 0)
+        d = {"/soul/asm": {"frames": frames, "missed": 0, "late": 0, "rate_hz": 249.5},
+             "/soul/controller": {"frames": 250 * i, "missed": 0, "late": 0, "rate_hz": 250.1}}
+        said.append(watch.update(d, float(i)))
+    assert not any(said)
+    j = watch.judge(5.0)
+    assert j["rate_hz"] == pytest.approx(249.5) and j["slowest"] == "/soul/asm"

@@ -27,6 +27,8 @@ from collections import deque
 from contextlib import contextmanager
 from typing import Any, Iterator, Mapping, Sequence, TextIO
 
+import numpy as np
+
 from soul_ao.commands.common import add_config_arguments, config_from_args
 
 HELP = "run the loop as ROS 2 nodes (one process each) and show its state; Ctrl-C stops all"
@@ -37,7 +39,8 @@ counters in the status line and the warnings (summed over the nodes):
           input came too late, to keep up with the loop)
   late    frames where the WFS measured against a mirror shape older than due (the ASM's
           positions of frame k - delay had not arrived yet)
-real time is "not held" when missed + late exceed 0.1 % of the frames (and 1 frame) over the last 5 s: lower
+real time is "not held" when a node's missed + late exceed 0.1 % of the frames due (and 1 frame) over
+the last 5 s, or the slowest node runs below 95 % of the rate asked (--pacing realtime): lower
 loop.frame_rate_hz (--set loop.frame_rate_hz=...) or use --pacing lockstep (deterministic, as fast
 as the machine allows).
 """
@@ -46,6 +49,8 @@ as the machine allows).
 OVERLOAD_FRACTION = 1e-3
 #: Seconds of diagnostics the real-time judgement looks back over.
 OVERLOAD_WINDOW_S = 5.0
+#: Real time not held either (real-time pacing) when the slowest node runs below this fraction of the rate asked.
+RATE_HELD_FRACTION = 0.95
 #: ... and at least this many of them (one hiccup in a window is not an overload).
 OVERLOAD_MIN_COUNT = 2
 #: Seconds between two repeats of the same overload warning.
@@ -137,20 +142,24 @@ class RealTimeWatch:
 
     Over the last ``window_s`` seconds: the loop's frames (the slowest node's), the missed and late
     frames (summed over nodes); real time is not held when missed + late exceed ``fraction`` of the
-    frames (and are at least ``min_count``). :meth:`update` returns a warning (or a recovery note) when there is something to say.
+    frames (and are at least ``min_count``), or (``check_rate``: real-time pacing) the slowest node runs
+    below 95 % of the rate asked. :meth:`update` returns a warning (or a recovery note) when there is something to say.
     """
 
     def __init__(self, rate_asked_hz: float, *, window_s: float = OVERLOAD_WINDOW_S,
                  fraction: float = OVERLOAD_FRACTION, repeat_s: float = OVERLOAD_REPEAT_S,
-                 min_count: int = OVERLOAD_MIN_COUNT) -> None:
+                 min_count: int = OVERLOAD_MIN_COUNT, check_rate: bool = True) -> None:
         self.rate_asked_hz, self.window_s, self.fraction, self.repeat_s = rate_asked_hz, window_s, fraction, repeat_s
-        self.min_count = min_count
+        self.min_count, self.check_rate = min_count, check_rate
         self.samples: deque[tuple[float, dict[str, dict[str, Any]]]] = deque()
         self.overloaded = False
         self._last_warning = -float("inf")
+        self._previous: dict[str, dict[str, Any]] | None = None
 
     def judge(self, now: float) -> dict[str, Any] | None:
-        """Figures over the window: frames, missed, late, rate reached, slowest node; None if too short."""
+        """Figures over the window, None if it is too short: frames due (the rate asked over the window,
+        or more if a node did more), missed and late (summed over the nodes), the worst node's share of
+        missed + late frames, and the rate reached (the frames the slowest node processed per second)."""
         if len(self.samples) < 2:
             return None
         t_new, new = self.samples[-1]
@@ -164,24 +173,41 @@ class RealTimeWatch:
         def delta(key: str, node: str) -> int:
             return max(int(new[node].get(key) or 0) - int(old[node].get(key) or 0), 0)
 
-        frames = {n: delta("frames", n) for n in nodes}
-        slowest = min(frames, key=frames.get)
         dt = t_new - t_old
-        missed = sum(delta("missed", n) for n in nodes)
-        late = sum(delta("late", n) for n in nodes)
-        loop_frames = frames[slowest] + missed if frames[slowest] else max(frames.values())
-        return {"seconds": dt, "frames": loop_frames, "missed": missed, "late": late,
-                "rate_hz": frames[slowest] / dt, "slowest": slowest,
-                "fraction": (missed + late) / max(loop_frames, 1)}
+        frames = {n: delta("frames", n) for n in nodes}
+        bad = {n: delta("missed", n) + delta("late", n) for n in nodes}
+        slowest = min(frames, key=frames.get)
+        worst = max(bad, key=bad.get)
+        due = max(int(round(self.rate_asked_hz * dt)), max(frames.values()), 1)
+        # The rate reached: the nodes' own figure (frames over their exact diagnostics period), the slowest
+        # node's median over the window; else from the frame counters (which may be up to 1 s stale).
+        reported = []
+        for t, d in self.samples:
+            rates = [float(x["rate_hz"]) for x in d.values() if x.get("rate_hz")]
+            if t >= t_old and rates:
+                reported.append(min(rates))
+        rate = float(np.median(reported)) if len(reported) >= 2 else frames[slowest] / dt
+        if reported:
+            slowest = min((n for n in nodes if new[n].get("rate_hz")), key=lambda n: float(new[n]["rate_hz"]),
+                          default=slowest)
+        return {"seconds": dt, "frames": due, "missed": sum(delta("missed", n) for n in nodes),
+                "late": sum(delta("late", n) for n in nodes), "rate_hz": rate, "slowest": slowest,
+                "worst": worst, "worst_bad": bad[worst], "fraction": bad[worst] / due}
 
     def update(self, diagnostics: Mapping[str, Mapping[str, Any]], now: float) -> str | None:
+        # A node's first diagnostics after its start mix the start-up with the loop: a sample counts
+        # only when every node had frames done in the previous one too.
+        previous, self._previous = self._previous, {n: dict(d) for n, d in diagnostics.items()}
+        if previous is None or not all(int((previous.get(n) or {}).get("frames") or 0) > 0 for n in diagnostics):
+            return None
         self.samples.append((now, {n: dict(d) for n, d in diagnostics.items()}))
         while len(self.samples) > 2 and now - self.samples[1][0] >= self.window_s:
             self.samples.popleft()
         j = self.judge(now)
         if j is None:
             return None
-        bad = j["missed"] + j["late"] > max(self.fraction * j["frames"], self.min_count - 1)
+        bad = j["worst_bad"] > max(self.fraction * j["frames"], self.min_count - 1) or \
+            (self.check_rate and j["rate_hz"] < RATE_HELD_FRACTION * self.rate_asked_hz)
         if bad and (not self.overloaded or now - self._last_warning >= self.repeat_s):
             self.overloaded, self._last_warning = True, now
             return self.warning(j)
@@ -194,11 +220,11 @@ class RealTimeWatch:
     def warning(self, j: Mapping[str, Any]) -> str:
         suggestion = max(1, int(j["rate_hz"] * 0.8 // 10 * 10) or int(j["rate_hz"] * 0.8))
         return (f"REAL TIME NOT HELD: over the last {j['seconds']:.0f} s the loop ran {j['rate_hz']:.0f} frames/s of "
-                f"the {self.rate_asked_hz:g} asked (x{j['rate_hz'] / self.rate_asked_hz:.2f}; slowest node "
-                f"{j['slowest']}), and {j['missed'] + j['late']} of {j['frames']} frames "
-                f"({100 * j['fraction']:.1f} %) were missed or late: missed {j['missed']} = frames that never "
-                f"ran before their deadline, late {j['late']} = the WFS measured against a mirror shape older "
-                f"than due. The loop is not running as SOUL would at this rate. Lower the rate "
+                f"the {self.rate_asked_hz:g} asked (x{j['rate_hz'] / self.rate_asked_hz:.2f}; the slowest node, "
+                f"{j['slowest']}, processed that many); {j['worst']} missed or was late on {j['worst_bad']} of the "
+                f"{j['frames']} frames due ({100 * j['fraction']:.1f} %). Over all nodes: missed {j['missed']} = "
+                f"frames that never ran before their deadline, late {j['late']} = the WFS measured against a mirror "
+                f"shape older than due. The loop is not running as SOUL would at this rate. Lower the rate "
                 f"(--set loop.frame_rate_hz={suggestion}) or use --pacing lockstep (deterministic, as fast as "
                 f"this machine allows).")
 
@@ -207,10 +233,20 @@ class WaitingLine:
     """``waiting for the first frame... 12 s`` as one line that updates (a terminal) or is said once."""
 
     def __init__(self, stream: TextIO = sys.stderr) -> None:
-        self.stream, self.start, self.shown = stream, time.monotonic(), False
+        self.stream, self.start, self.shown, self.said = stream, time.monotonic(), False, False
         self.tty = bool(getattr(stream, "isatty", lambda: False)())
 
+    def interrupt(self) -> None:
+        """Other lines come (events): end the updating line there; it goes on below them."""
+        if self.tty and self.shown:
+            self.stream.write("\n")
+            self.stream.flush()
+        self.shown = False
+
     def tick(self, what: str = "waiting for the first frame") -> None:
+        if self.said and not self.tty:
+            return
+        self.said = True
         elapsed = time.monotonic() - self.start
         if self.tty:
             self.stream.write(f"\r{what}... {elapsed:4.0f} s")
@@ -347,7 +383,7 @@ def main(args: argparse.Namespace) -> int:
     last_values: tuple[float, float] | None = None
     last_frame_seen: int | None = None
     rate = config.loop.frame_rate_hz
-    watch = RealTimeWatch(rate)
+    watch = RealTimeWatch(rate, check_rate=args.pacing == "realtime")
     try:
         graph.start()
         print(f"started {', '.join(f'{n.name} (pid {n.pid})' for n in graph.nodes)}; "
@@ -363,8 +399,8 @@ def main(args: argparse.Namespace) -> int:
             with monitor._lock:
                 new_events = monitor.events[printed:]
             printed += len(new_events)
-            if new_events and waiting.shown:
-                waiting.end()
+            if new_events:
+                waiting.interrupt()
             for event in new_events:
                 print(format_event(event), flush=True)
             dead = [(n, rc) for n, rc in graph.poll()]
