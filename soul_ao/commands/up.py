@@ -35,8 +35,8 @@ HELP = "run the loop as ROS 2 nodes (one process each) and show its state; Ctrl-
 
 COUNTERS_HELP = """\
 counters in the status line and the warnings (summed over the nodes):
-  missed  frames that never ran before their deadline (real time: a node skipped a frame whose
-          input came too late, to keep up with the loop)
+  missed  frames that never ran before their deadline (real time: a turbulence tick more than a
+          period late, or a frame a node skipped because its input came too late)
   late    frames where the WFS measured against a mirror shape older than due (the ASM's
           positions of frame k - delay had not arrived yet)
 real time is "not held" when a node's missed + late exceed 0.1 % of the frames due (and 1 frame) over
