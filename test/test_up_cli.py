@@ -145,3 +145,22 @@ def test_sigint_while_recording_prints_the_summary_and_the_recorders_report(env,
     assert re.search(r"^topic\s+recorded\s+published\s+missing", report, re.M), report
     assert re.search(r"^/soul/strehl\s+[1-9]\d*\s", report, re.M), report
     assert len(list((tmp_path / "bags").glob("soul_*/metadata.yaml"))) == 1
+
+
+def test_gateway_answers_and_a_second_one_in_the_same_domain_keeps_its_socket(tmp_path):
+    from soul_ao.commands.param import run_request
+    from soul_ao.nodes.param_client import ParamGateway, ask_gateway, gateway_path
+
+    d = unique_domain_id(700)
+    assert ask_gateway({"action": "list", "node": "controller"}, domain_id=d) is None      # none yet: go direct
+    first = ParamGateway(run_request, domain_id=d)
+    second = ParamGateway(run_request, domain_id=d)          # replaces the socket of the first
+    try:
+        first.close()
+        assert gateway_path(domain_id=d).exists()            # the first did not remove the second's
+        answer = ask_gateway({"action": "get", "node": "nosuch", "names": ["x"], "timeout": 0.2}, domain_id=d)
+        assert answer["rc"] == 2 and "parameter service /soul/nosuch/get_parameters not available" in answer["err"]
+    finally:
+        second.close()
+    assert not gateway_path(domain_id=d).exists()
+    assert ask_gateway({"action": "list", "node": "controller"}, domain_id=d) is None

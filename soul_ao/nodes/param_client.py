@@ -445,6 +445,7 @@ class ParamGateway:
             self.path.unlink()                      # a socket left by a killed run
         self._server = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
         self._server.bind(str(self.path))
+        self._inode = self.path.stat().st_ino            # ours: a later up in the same domain may replace it
         self._server.listen(4)
         self._closed = False
         self._thread = threading.Thread(target=self._serve, name="param-gateway", daemon=True)
@@ -506,7 +507,7 @@ class ParamGateway:
             self._server.close()
         finally:
             try:
-                if self.path.exists():
+                if self.path.stat().st_ino == self._inode:
                     self.path.unlink()
             except OSError:
                 pass
