@@ -173,3 +173,29 @@ def test_compare_of_runs_of_different_lengths_uses_the_common_frames_and_fills_e
     late = _write_run(tmp_path / "late", 1.0, seed=4, n_frames=300, first=3000)
     assert cli(["compare", str(a), str(late)]) == 2
     assert f"{a} (frames 0..1999) and {late} (frames 3000..3299) have no frame in common" in capsys.readouterr().err
+
+
+def test_a_real_time_run_analysed_at_another_rate_is_warned(tmp_path: Path, capsys) -> None:
+    from rosbags.typesys import Stores, get_typestore
+
+    store = get_typestore(Stores.ROS2_KILTED)
+    path = tmp_path / "rt"
+    rng = np.random.default_rng(5)
+    with BagWriter(path) as w:
+        w.add_topic("/soul/modal_measurement")
+        text, _ = store.generate_msgdef("std_msgs/msg/String", ros_version=2)
+        w.add_topic("/soul/loop_diagnostics", "std_msgs/msg/String", definition=text,
+                    type_hash=store.hash_rihs01("std_msgs/msg/String"))
+        for k in range(600):
+            t = T0 + k * 4_000_000                                   # 250 Hz
+            w.write("/soul/modal_measurement", encode_frame(k, rng.normal(0, 10, N_MODES), ["modes"]), t)
+            if k % 250 == 0:
+                for node in ("/soul/asm", "/soul/controller"):
+                    d = {"node": node, "pacing": "realtime", "frames": k + 1, "rate_hz": 249.0 if k else 80.0}
+                    w.write("/soul/loop_diagnostics", _string_cdr(json.dumps(d)), t)
+    assert cli(["analyze", str(path)]) == 0
+    out = capsys.readouterr().out
+    assert ("warning: the nodes of this real-time run ran at ~249 frames/s (recorded loop_diagnostics), but the "
+            "analysis uses 1000 Hz") in out and "--frame-rate 249" in out
+    assert cli(["analyze", str(path), "--frame-rate", "250"]) == 0
+    assert "warning: the nodes" not in capsys.readouterr().out

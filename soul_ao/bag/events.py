@@ -233,13 +233,14 @@ def split_timeline(timeline: list[ParameterChange]) -> tuple[list[ParameterChang
     return starting, changes
 
 
-def read_loop_events(path: str | os.PathLike[str]) -> list[dict[str, Any]]:
-    """Every ``loop_events`` entry of the bag (any event type), in log-time order."""
+def read_loop_events(path: str | os.PathLike[str], suffix: str = "/loop_events") -> list[dict[str, Any]]:
+    """Every ``loop_events`` entry of the bag (any event type), in log-time order (``suffix``
+    ``/loop_diagnostics``: the nodes' diagnostics)."""
     from soul_ao.bag.cdr import decode_message
     from soul_ao.bag.reader import iter_raw, open_bag
 
     info = open_bag(path)
-    topics = [t for t in info.topics if t.endswith("/loop_events")]
+    topics = [t for t in info.topics if t.endswith(suffix)]
     out: list[tuple[int, dict[str, Any]]] = []
     for topic, log_ns, raw in iter_raw(path, topics) if topics else ():
         try:
@@ -250,3 +251,20 @@ def read_loop_events(path: str | os.PathLike[str]) -> list[dict[str, Any]]:
             out.append((int(log_ns), event))
     out.sort(key=lambda x: x[0])
     return [e for _, e in out]
+
+
+def recorded_pacing(path: str | os.PathLike[str]) -> tuple[str | None, float | None]:
+    """(pacing, rate reached in Hz) of a run from its recorded ``loop_diagnostics``: the pacing the nodes
+    report and, in real time, the median over the run of the slowest node's rate; (None, None) without
+    diagnostics."""
+    diagnostics = [d for d in read_loop_events(path, "/loop_diagnostics") if isinstance(d.get("node"), str)]
+    if not diagnostics:
+        return None, None
+    pacing = next((str(d["pacing"]) for d in diagnostics if d.get("pacing")), None)
+    rates: dict[str, list[float]] = {}
+    for d in diagnostics:
+        if d.get("rate_hz") and int(d.get("frames") or 0) > 0:
+            rates.setdefault(d["node"], []).append(float(d["rate_hz"]))
+    # each node's steady rate: the median of its reports without the first (start-up) and last (finish)
+    steady = [float(np.median(r[1:-1])) for r in rates.values() if len(r) >= 3]
+    return pacing, (min(steady) if steady and pacing == "realtime" else None)

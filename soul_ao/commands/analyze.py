@@ -103,6 +103,7 @@ def print_analysis(path: str, args: argparse.Namespace) -> int:
     print(f"bag {path}: frames {s.frames[0]}..{s.frames[-1]} ({s.frames.size} used), frame rate {s.frame_rate_hz:g} Hz, "
           f"delay {s.delay_frames} frames, {n_modes} modes")
     print(f"run: {info.describe()} ({where})")
+    check_rate(path, s.frame_rate_hz)
     # -- residual and POL per group
     print("\nmodal residual (variance in nm^2, rms in nm) per mode group:")
     print(f"  {'modes':>9}  {'res var':>12}  {'res rms':>9}  {'POL var':>12}  {'POL rms':>9}  {'med f Hz':>8}  {'peak f Hz':>9}")
@@ -213,6 +214,21 @@ def _recorded_start(timeline, node_suffix: str, name: str, kinds=(str,)):
                 and isinstance(c.value, kinds) and not isinstance(c.value, bool):
             return c.value
     return None
+
+
+def check_rate(path: str, frame_rate_hz: float) -> str | None:
+    """Warn (and return the warning) when a real-time run's recorded rate is not the rate analysed."""
+    from soul_ao.bag.events import recorded_pacing
+
+    pacing, reached = recorded_pacing(path)
+    if pacing != "realtime" or reached is None or abs(reached - frame_rate_hz) <= 0.1 * frame_rate_hz:
+        return None
+    text = (f"warning: the nodes of this real-time run ran at ~{reached:.0f} frames/s (recorded loop_diagnostics), "
+            f"but the analysis uses {frame_rate_hz:g} Hz (configuration): frequencies, PSDs and the RTF theory "
+            f"are off by x{frame_rate_hz / reached:.2f}; give the run's rate: --frame-rate {reached:.0f} "
+            f"(or --set loop.frame_rate_hz=...), or, if the run could not hold its rate, see soul-ao up's warnings")
+    print(text)
+    return text
 
 
 def run_info(path: str, s, config, timeline, args: argparse.Namespace):
