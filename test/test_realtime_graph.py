@@ -57,13 +57,19 @@ def in_process_fps(cache_env) -> float:
     return loop.run(300).frames_per_s
 
 
-def run(cache_env, n_frames: int, *, pacing: str, overrides=(), timeout_s: float = 120.0, **kw) -> dict:
-    """Run the graph for ``n_frames`` frames; the strehl telemetry per frame, events and diagnostics."""
+def run(cache_env, n_frames: int, *, pacing: str, overrides=(), timeout_s: float = 120.0, from_frame_0: bool = False,
+        **kw) -> dict:
+    """Run the graph for ``n_frames`` frames; the strehl telemetry per frame, events and diagnostics.
+
+    With ``from_frame_0`` the loop waits for the monitor (it reads a turbulence topic) before its
+    first frame, so the monitor sees every frame.
+    """
     d = domain()
-    with LoopMonitor(("strehl",), namespace=NAMESPACE, domain_id=d) as monitor:
+    topics = ("strehl", "turbulence_modes") if from_frame_0 else ("strehl",)
+    with LoopMonitor(topics, namespace=NAMESPACE, domain_id=d, keep_values=True) as monitor:
         with LoopGraph(overrides=[*SMALL, *overrides], pacing=pacing, namespace=NAMESPACE, domain_id=d,
                        max_frames=n_frames,
-                       env=cache_env, observers=0, **kw) as graph:
+                       env=cache_env, observers=int(from_frame_0), **kw) as graph:
             graph.wait(timeout_s, LOOP_NODES)
             time.sleep(1.5)                                   # the last diagnostics and telemetry
             logs = {n.name: graph.log(n.name)[-2000:] for n in graph.nodes}
@@ -114,7 +120,7 @@ def test_batched_telemetry_bag_analyses_like_the_per_frame_bag(cache_env, tmp_pa
     for batch in (1, 50):
         bag = tmp_path / f"batch{batch}"
         result = run(cache_env, n_frames, pacing="lockstep", overrides=[f"telemetry.batch_frames={batch}"],
-                     with_recorder=True, node_parameters={"recorder": {"output": str(bag)}})
+                     with_recorder=True, node_parameters={"recorder": {"output": str(bag)}}, from_frame_0=True)
         assert len(result["frames"]) == n_frames, result["logs"]
         counts[batch] = open_bag(bag).topics[f"{NAMESPACE}/residual_modes"].message_count
         topics = TopicNames(**{f: f"{NAMESPACE}/{getattr(TopicNames, f).rsplit('/', 1)[1]}"

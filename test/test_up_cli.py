@@ -142,7 +142,7 @@ def test_sigint_while_recording_prints_the_summary_and_the_recorders_report(env,
     assert up.returncode == 0, err
     assert re.search(r"^stopped by SIGINT: \d+ frames in [0-9.]+ s since start", out, re.M), out
     report = out[out.index("\nrecorder:\n"):]
-    assert re.search(r"^topic\s+recorded\s+published\s+missing", report, re.M), report
+    assert re.search(r"^topic\s+recorded\s+frames\s+published\s+missing", report, re.M), report
     assert re.search(r"^/soul/strehl\s+[1-9]\d*\s", report, re.M), report
     assert len(list((tmp_path / "bags").glob("soul_*/metadata.yaml"))) == 1
 

@@ -424,12 +424,27 @@ class FrameBuffer:
 
 
 def run_node(node_class: type[LoopNode], args: Sequence[str] | None = None) -> int:
-    """``main()`` of a loop node: init, build, spin (EventsExecutor) until max_frames or a signal."""
+    """``main()`` of a loop node: init, build, spin (EventsExecutor) until max_frames or a signal.
+
+    SIGINT/SIGTERM end the spinning at the next frame boundary; the node then publishes its partly
+    filled telemetry batches and waits for its readers (a recorder) to acknowledge them, so a run
+    stopped by Ctrl-C loses no telemetry. A second signal leaves at once.
+    """
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     from rclpy.executors import ExternalShutdownException
     from rclpy.experimental import EventsExecutor
+    from rclpy.signals import SignalHandlerOptions
 
-    rclpy.init(args=list(sys.argv if args is None else args))
+    rclpy.init(args=list(sys.argv if args is None else args), signal_handler_options=SignalHandlerOptions.NO)
+    stop_signal: list[int] = []
+
+    def on_signal(signum: int, _frame: Any) -> None:
+        if stop_signal:
+            raise KeyboardInterrupt
+        stop_signal.append(signum)
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
     node: LoopNode | None = None
     executor = None
     code = 0
@@ -438,13 +453,16 @@ def run_node(node_class: type[LoopNode], args: Sequence[str] | None = None) -> i
         executor = EventsExecutor()
         executor.add_node(node)
         node.start_timers()
-        while not node.finished.done():      # (without a timeout, Kilted's EventsExecutor busy-waits)
-            executor.spin_until_future_complete(node.finished, timeout_sec=1.0)
+        while not node.finished.done() and not stop_signal:  # (no timeout: Kilted's EventsExecutor busy-waits)
+            executor.spin_until_future_complete(node.finished, timeout_sec=0.2)
         if node.finished.done():
             # Stay a moment after the last frame: an observer whose reader matched this node's
             # writers late (discovery is asynchronous) still gets the history (transient-local).
             time.sleep(FINISH_LINGER_S)
             node.wait_all_acked()
+        else:
+            node.flush_telemetry()
+            node.wait_all_acked(timeout_s=1.0)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except SoulAOError as err:

@@ -219,9 +219,24 @@ class LoopGraph:
         return node.log_path.read_text(errors="replace")
 
     def stop(self, timeout_s: float = 5.0) -> dict[str, int | None]:
-        """Stop every node: SIGINT, then SIGTERM, then SIGKILL; return the exit codes."""
+        """Stop every node: SIGINT, then SIGTERM, then SIGKILL; return the exit codes.
+
+        The loop nodes go first, the other nodes (recorder) after them: a loop node publishes its
+        last telemetry batch when it stops, and the recorder must still be there to take it.
+        """
+        loop = [n for n in self.nodes if n.name in LOOP_NODES]
+        for group in (loop, [n for n in self.nodes if n not in loop]):
+            self._stop_group(group, timeout_s)
+        for n in self.nodes:                     # anything left in a node's group (children)
+            if n.process is not None:
+                _signal_group(n.process, signal.SIGKILL)
+        codes = {n.name: n.returncode() for n in self.nodes}
+        return codes
+
+    @staticmethod
+    def _stop_group(nodes: list[NodeProcess], timeout_s: float) -> None:
         for sig, wait_s in ((signal.SIGINT, timeout_s), (signal.SIGTERM, 2.0), (signal.SIGKILL, 5.0)):
-            alive = [n for n in self.nodes if n.process is not None and n.process.poll() is None]
+            alive = [n for n in nodes if n.process is not None and n.process.poll() is None]
             if not alive:
                 break
             for n in alive:
@@ -232,11 +247,6 @@ class LoopGraph:
                     n.process.wait(timeout=max(deadline - time.monotonic(), 0.01))
                 except subprocess.TimeoutExpired:
                     pass
-        for n in self.nodes:                     # anything left in a node's group (children)
-            if n.process is not None:
-                _signal_group(n.process, signal.SIGKILL)
-        codes = {n.name: n.returncode() for n in self.nodes}
-        return codes
 
     def close(self) -> None:
         self.stop()
