@@ -145,6 +145,9 @@ def test_sigint_while_recording_prints_the_summary_and_the_recorders_report(env,
     assert re.search(r"^topic\s+recorded\s+frames\s+published\s+missing", report, re.M), report
     assert re.search(r"^/soul/strehl\s+[1-9]\d*\s", report, re.M), report
     assert len(list((tmp_path / "bags").glob("soul_*/metadata.yaml"))) == 1
+    # nothing lost at Ctrl-C: the WFS's last partial telemetry batch reached the bag, frame for frame
+    frames = {m.group(1): int(m.group(2)) for m in re.finditer(r"^/soul/(\w+)\s+\d+\s+(\d+)\s", report, re.M)}
+    assert frames["strehl"] == frames["residual_modes"] == frames["slopes"], frames
 
 
 def test_gateway_answers_and_a_second_one_in_the_same_domain_keeps_its_socket(tmp_path):
