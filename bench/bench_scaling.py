@@ -1,7 +1,7 @@
 """How speed scales with the system: in-process and lock-step-graph frames/s, CPU per frame per node.
 
 Usage: python bench/bench_scaling.py [--frames 1000] [--cases 10x100,20x300,40x100,40x300,40x500] [--record]
-       [--set key=value ...]
+       [--composed] [--set key=value ...]
 
 For each case ``<sub-apertures>x<controlled modes>`` (fast WFS model; the KL basis has
 ``controlled + 100`` modes, so uncontrolled modes carry aliasing) it prints:
@@ -11,7 +11,10 @@ For each case ``<sub-apertures>x<controlled modes>`` (fast WFS model; the KL bas
   frames ~100 and ~``frames - 60``, measured from the telemetry a :class:`LoopMonitor` receives, and
   the ratio to in-process;
 - CPU ms per frame of each node process over the same frames (from /proc/<pid>/stat), and the rate a
-  machine with one core per node would hold: 1000 / (the busiest node's ms per frame).
+  machine with one core per node would hold: 1000 / (the busiest node's ms per frame);
+- with ``--composed``, the same lock-step graph with the loop nodes composed (ROS 2 composition):
+  all four in one process, and in two processes (turbulence + WFS, controller + ASM), with their
+  ratios to in-process.
 
 Every figure of one run comes from the same machine at the same time: compare ratios, not absolute
 frames/s across machines.
@@ -33,6 +36,9 @@ from soul_ao.nodes.ros_env import unique_domain_id  # noqa: E402
 from soul_ao.system import SoulSystem  # noqa: E402
 
 CLOCK_TICKS = os.sysconf("SC_CLK_TCK")
+#: Compositions measured with --composed: (label, LoopGraph's composed argument).
+COMPOSITIONS = (("one process", True),
+                ("two processes", [("turbulence_source", "wfs_camera"), ("controller", "asm")]))
 
 
 def cpu_seconds(pid: int) -> float:
@@ -70,19 +76,19 @@ def _wait_frame(monitor: LoopMonitor, topic: str, frame: int, timeout_s: float) 
     raise SystemExit(f"the graph did not reach frame {frame} of {topic} in {timeout_s:.0f} s")
 
 
-def graph_lockstep(overrides: list[str], n_frames: int, record: bool, seed: int) -> dict:
-    """Frames/s and CPU ms per frame per node of a lock-step graph run of ``n_frames`` frames."""
+def graph_lockstep(overrides: list[str], n_frames: int, record: bool, seed: int, composed: bool = False) -> dict:
+    """Frames/s and CPU ms per frame per node process of a lock-step graph run of ``n_frames`` frames."""
     domain = unique_domain_id(seed)
     with tempfile.TemporaryDirectory() as tmp:
         parameters = {"recorder": {"output": os.path.join(tmp, "bag")}} if record else {}
         with LoopMonitor(["strehl"], domain_id=domain, keep_values=False) as monitor, \
                 LoopGraph(overrides=overrides, domain_id=domain, max_frames=n_frames, with_recorder=record,
-                          node_parameters=parameters) as graph:
+                          node_parameters=parameters, composed=composed) as graph:
             k0, t0 = _wait_frame(monitor, "strehl", 100, 300)
             cpu0 = {n.name: cpu_seconds(n.pid) for n in graph.nodes}
             k1, t1 = _wait_frame(monitor, "strehl", n_frames - 60, 600)
             cpu1 = {n.name: cpu_seconds(n.pid) for n in graph.nodes}
-            graph.wait(60, LOOP_NODES)
+            graph.wait(60, [n.name for n in graph.nodes if n.name != "recorder"])
     frames = max(k1 - k0, 1)
     return {"fps": frames / (t1 - t0), "cpu_ms": {n: 1e3 * (cpu1[n] - cpu0[n]) / frames for n in cpu0}}
 
@@ -92,6 +98,7 @@ def main() -> None:
     parser.add_argument("--frames", type=int, default=1000)
     parser.add_argument("--cases", default="10x100,20x300,40x100,40x300,40x500")
     parser.add_argument("--record", action="store_true", help="run the recorder in the graph")
+    parser.add_argument("--composed", action="store_true", help="also run the loop nodes composed in one process")
     parser.add_argument("--set", dest="overrides", action="append", default=[])
     args = parser.parse_args()
     print(f"machine: {os.cpu_count()} cores; fast WFS model; recorder {'on' if args.record else 'off'}; "
@@ -107,6 +114,11 @@ def main() -> None:
         cpu = " ".join(f"{graph['cpu_ms'][n]:17.2f}" for n in graph["cpu_ms"])
         print(f"{case:>8} {fps:11.1f} {graph['fps']:8.1f} {graph['fps'] / fps:6.2f}  {'':12} {cpu}  "
               f"{1e3 / busiest:16.0f}", flush=True)
+        for j, (label, groups) in enumerate(COMPOSITIONS if args.composed else ()):
+            run = graph_lockstep(overrides, args.frames, args.record, 80 + 3 * i + j, composed=groups)
+            cpu = " ".join(f"{n}={ms:.2f}" for n, ms in run["cpu_ms"].items())
+            print(f"{'':>8} composed, {label}: {run['fps']:.1f} frames/s ({run['fps'] / fps:.2f} of in-process); "
+                  f"CPU ms/frame {cpu}", flush=True)
 
 
 if __name__ == "__main__":

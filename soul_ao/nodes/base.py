@@ -430,6 +430,13 @@ def run_node(node_class: type[LoopNode], args: Sequence[str] | None = None) -> i
     filled telemetry batches and waits for its readers (a recorder) to acknowledge them, so a run
     stopped by Ctrl-C loses no telemetry. A second signal leaves at once.
     """
+    return run_nodes([node_class], args)
+
+
+def run_nodes(node_classes: Sequence[type[LoopNode]], args: Sequence[str] | None = None) -> int:
+    """Several loop nodes composed in one process: one system built once and shared (each stage
+    uses its own part of it, as in :class:`soul_ao.loop.LockstepLoop`), one executor; otherwise as
+    :func:`run_node`, which is the one-node case."""
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     from rclpy.executors import ExternalShutdownException
     from rclpy.experimental import EventsExecutor
@@ -445,33 +452,36 @@ def run_node(node_class: type[LoopNode], args: Sequence[str] | None = None) -> i
 
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
-    node: LoopNode | None = None
+    nodes: list[LoopNode] = []
     executor = None
     code = 0
     try:
-        node = node_class()
+        for node_class in node_classes:
+            nodes.append(node_class(system=nodes[0].system if nodes else None))
         executor = EventsExecutor()
-        executor.add_node(node)
-        node.start_timers()
-        while not node.finished.done() and not stop_signal:  # (no timeout: Kilted's EventsExecutor busy-waits)
-            executor.spin_until_future_complete(node.finished, timeout_sec=0.2)
-        if node.finished.done():
-            # Stay a moment after the last frame: an observer whose reader matched this node's
+        for node in nodes:
+            executor.add_node(node)
+            node.start_timers()
+        while not stop_signal and (waiting := [n for n in nodes if not n.finished.done()]):
+            # (with a timeout: without one, Kilted's EventsExecutor busy-waits)
+            executor.spin_until_future_complete(waiting[0].finished, timeout_sec=0.2)
+        if not stop_signal:
+            # Stay a moment after the last frame: an observer whose reader matched these nodes'
             # writers late (discovery is asynchronous) still gets the history (transient-local).
             time.sleep(FINISH_LINGER_S)
-            node.wait_all_acked()
-        else:
-            node.flush_telemetry()
-            node.wait_all_acked(timeout_s=1.0)
+        for node in nodes:
+            node.flush_telemetry()                  # (nothing left after max_frames)
+            node.wait_all_acked(timeout_s=1.0 if stop_signal else 2.0)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except SoulAOError as err:
-        print(f"{node_class.NODE_NAME}: error: {err}", file=sys.stderr)
+        names = ", ".join(c.NODE_NAME for c in node_classes)
+        print(f"{names}: error: {err}", file=sys.stderr)
         code = 2
     finally:
         if executor is not None:
             executor.shutdown()
-        if node is not None:
+        for node in nodes:
             node.destroy_node()
         rclpy.try_shutdown()
     return code

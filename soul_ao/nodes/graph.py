@@ -27,7 +27,7 @@ import subprocess
 import sys
 import tempfile
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -52,11 +52,12 @@ class GraphError(SoulAOError):
 
 @dataclass
 class NodeProcess:
-    """One node of the graph: its name, extra parameters and, once started, its process."""
+    """One process of the graph (a node, or the composed loop nodes): its name, extra parameters (of
+    the ROS node of that name) and, once started, its process."""
 
     name: str
     module: str
-    parameters: dict[str, Any] = field(default_factory=dict)
+    hosted: tuple[str, ...] = ()    #: the loop nodes a composed process runs (its command-line arguments)
     process: subprocess.Popen | None = None
     log_path: Path | None = None
     restarts: int = 0
@@ -79,6 +80,10 @@ class LoopGraph:
         pacing: ``lockstep`` or ``realtime``.
         domain_id: ROS_DOMAIN_ID of the processes (None = inherit).
         with_recorder: also start the ``recorder`` node.
+        composed: run loop nodes composed (``soul_ao.nodes.composed``, one executor per process)
+            instead of one process each: ``True`` = all four in one process, or groups of node
+            names, e.g. ``[("turbulence_source", "wfs_camera"), ("controller", "asm")]``; each
+            process is named by its nodes joined with ``+`` (restart and kill act on it).
         observers: processes besides the nodes (a :class:`LoopMonitor` subscribed to a turbulence topic)
             that the loop waits for before its first frame.
         extra_ros_args: more ``--ros-args`` arguments given to every node.
@@ -91,6 +96,7 @@ class LoopGraph:
     def __init__(self, config_path: str | os.PathLike[str] | None = None, overrides: Sequence[str] = (), *,
                  namespace: str = "/soul", pacing: str = "lockstep", domain_id: int | None = None,
                  with_recorder: bool = False, observers: int = 0, extra_ros_args: Sequence[str] = (), max_frames: int = 0,
+                 composed: bool | Sequence[Sequence[str]] = False,
                  node_parameters: dict[str, dict[str, Any]] | None = None,
                  log_dir: str | os.PathLike[str] | None = None, env: dict[str, str] | None = None) -> None:
         if pacing not in ("lockstep", "realtime"):
@@ -106,12 +112,20 @@ class LoopGraph:
         self._tmp: tempfile.TemporaryDirectory[str] | None = None
         self.log_dir = Path(log_dir) if log_dir is not None else None
         parameters = node_parameters or {}
-        names = [*LOOP_NODES, *(["recorder"] if with_recorder else [])]
-        self.nodes: list[NodeProcess] = [NodeProcess(n, NODE_MODULES[n], dict(parameters.get(n, {}))) for n in names]
+        #: ROS node name -> its parameters (written to the graph's parameter file).
+        self.parameters: dict[str, dict[str, Any]] = {n: dict(p) for n, p in parameters.items()}
+        groups = [LOOP_NODES] if composed is True else [tuple(g) for g in (composed or [])]
+        grouped = [n for g in groups for n in g]
+        if sorted(grouped) != sorted(set(grouped)) or not set(grouped) <= set(LOOP_NODES):
+            raise GraphError(f"composed: groups of distinct loop nodes ({', '.join(LOOP_NODES)}), got {groups}")
+        loop = [NodeProcess("+".join(g), "soul_ao.nodes.composed", tuple(g)) for g in groups] + \
+            [NodeProcess(n, NODE_MODULES[n]) for n in LOOP_NODES if n not in grouped]
+        self.nodes: list[NodeProcess] = [*loop, *([NodeProcess("recorder", NODE_MODULES["recorder"])]
+                                                  if with_recorder else [])]
         # The loop waits for its observers' subscriptions, so they see it from frame 0.
         audience = 1 + int(observers) + int(with_recorder)
         if audience > 1:
-            self.node("turbulence_source").parameters.setdefault("wait_for_subscribers", audience)
+            self.parameters.setdefault("turbulence_source", {}).setdefault("wait_for_subscribers", audience)
         self._params_file: Path | None = None
 
     # --- nodes -----------------------------------------------------------------------------------
@@ -123,14 +137,15 @@ class LoopGraph:
 
     def add_node(self, name: str, module: str | None = None, parameters: dict[str, Any] | None = None) -> NodeProcess:
         """Add a node by name (e.g. ``recorder``) before :meth:`start`."""
-        node = NodeProcess(name, module or NODE_MODULES[name], dict(parameters or {}))
+        node = NodeProcess(name, module or NODE_MODULES[name])
+        self.parameters.setdefault(name, {}).update(parameters or {})
         self.nodes.append(node)
         return node
 
     def command(self, node: NodeProcess) -> list[str]:
         """The command line that starts ``node``."""
         assert self._params_file is not None
-        return [sys.executable, "-m", node.module, "--ros-args", "-r", f"__ns:={self.namespace}",
+        return [sys.executable, "-m", node.module, *node.hosted, "--ros-args", "-r", f"__ns:={self.namespace}",
                 "--params-file", str(self._params_file), *self.extra_ros_args]
 
     def _write_parameters(self) -> None:
@@ -139,9 +154,9 @@ class LoopGraph:
         if self.overrides:                     # an empty YAML list has no type for rcl: leave it out
             common["overrides"] = self.overrides
         data: dict[str, Any] = {"/**": {"ros__parameters": common}}
-        for node in self.nodes:
-            if node.parameters:
-                data[f"{self.namespace}/{node.name}"] = {"ros__parameters": node.parameters}
+        for name, parameters in self.parameters.items():
+            if parameters:
+                data[f"{self.namespace}/{name}"] = {"ros__parameters": parameters}
         assert self.log_dir is not None
         self._params_file = self.log_dir / "graph_parameters.yaml"
         self._params_file.write_text(yaml.safe_dump(data, sort_keys=False))
@@ -224,7 +239,7 @@ class LoopGraph:
         The loop nodes go first, the other nodes (recorder) after them: a loop node publishes its
         last telemetry batch when it stops, and the recorder must still be there to take it.
         """
-        loop = [n for n in self.nodes if n.name in LOOP_NODES]
+        loop = [n for n in self.nodes if n.name in LOOP_NODES or n.hosted]
         for group in (loop, [n for n in self.nodes if n not in loop]):
             self._stop_group(group, timeout_s)
         for n in self.nodes:                     # anything left in a node's group (children)

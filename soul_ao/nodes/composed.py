@@ -1,0 +1,40 @@
+"""``composed``: loop nodes composed in one process, one executor (ROS 2 composition).
+
+Usage: ``python -m soul_ao.nodes.composed [NODE ...] [--ros-args ...]`` with NODE among
+``turbulence_source``, ``wfs_camera``, ``controller``, ``asm`` (default: all four). The nodes are the
+same as when each runs alone (names, topics, parameters unchanged; ``ros2 run soul_ao <node>``
+still starts one alone) and share one system build. Composition trades the cores of separate
+processes for the per-message wake-ups of inter-process delivery; two groups (e.g. turbulence and
+WFS in one process, controller and ASM in another) keep two cores busy with half the inter-process
+messages. ``bench/bench_scaling.py --composed`` measures each.
+"""
+
+from __future__ import annotations
+
+import sys
+
+from soul_ao.errors import SoulAOError
+from soul_ao.nodes.asm import AsmNode
+from soul_ao.nodes.base import run_nodes
+from soul_ao.nodes.controller import ControllerNode
+from soul_ao.nodes.turbulence_source import TurbulenceSourceNode
+from soul_ao.nodes.wfs_camera import WfsCameraNode
+
+#: The loop nodes in the order the light travels.
+LOOP_NODE_CLASSES = {c.NODE_NAME: c for c in (TurbulenceSourceNode, WfsCameraNode, ControllerNode, AsmNode)}
+
+
+def main(args: list[str] | None = None) -> int:
+    argv = list(sys.argv if args is None else args)
+    ros_at = argv.index("--ros-args") if "--ros-args" in argv else len(argv)
+    names = argv[1:ros_at] or list(LOOP_NODE_CLASSES)
+    unknown = [n for n in names if n not in LOOP_NODE_CLASSES]
+    if unknown:
+        print(f"composed: error: {SoulAOError(f'unknown loop node(s) {unknown}; known: {list(LOOP_NODE_CLASSES)}')}",
+              file=sys.stderr)
+        return 2
+    return run_nodes([LOOP_NODE_CLASSES[n] for n in names], [argv[0], *argv[ros_at:]])
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
