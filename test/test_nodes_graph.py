@@ -107,6 +107,15 @@ def test_lockstep_graph_is_bit_identical_to_the_in_process_loop(graph_run, refer
     assert graph_run["strehl"][40:, 0].mean() > 0.5
 
 
+@pytest.mark.parametrize("composed", [True, [("turbulence_source", "wfs_camera"), ("controller", "asm")]],
+                         ids=["one-process", "two-processes"])
+def test_composed_loop_nodes_are_bit_identical_to_the_in_process_loop(cache_env, reference, composed):
+    """ROS 2 composition (loop nodes sharing a process and an executor) changes nothing in the numbers."""
+    run = run_graph(cache_env, composed=composed)
+    for topic in TOPICS:
+        np.testing.assert_array_equal(run[topic], reference[topic], err_msg=topic)
+
+
 def test_two_lockstep_runs_with_one_seed_are_identical(graph_run, cache_env):
     again = run_graph(cache_env, n_frames=40)
     for topic in TOPICS:
