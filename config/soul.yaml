@@ -71,5 +71,5 @@ science:
   psf_every_frames: 10           # long-exposure PSF accumulated every N frames
 
 calibration:
-  cache_dir: ""                  # "" = $XDG_CACHE_HOME/soul_ao or ~/.cache/soul_ao
+  cache_dir: ""                  # "" = $SOUL_AO_CACHE, else $XDG_CACHE_HOME/soul_ao, else ~/.cache/soul_ao
   amplitude_nm: 5.0              # [nm rms OPD] push-pull amplitude of each mode (20 nm: 5% non-linear on mode 550)
