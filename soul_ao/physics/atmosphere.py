@@ -8,9 +8,13 @@ never repeats. The stencil is multi-resolution: the last 4 rows whole, then rows
 each, keeping every (k // 2)-th column of row k, then 5 points across the strip at 2, 3 and 4 screen
 widths back (~34 m at SOUL scale). A screen moves along its own axis; the pupil samples it along the
 layer's wind direction through rotated coordinates, with bilinear interpolation for the sub-pixel
-shifts. Sampling coordinates and column weights are precomputed; a step costs a few vector
-operations on the valid pupil pixels per layer, plus, now and then, one new row (a ~165 x 770
-matrix-vector product at SOUL scale). The extrusion model is cached and shared by all layers.
+shifts. Sampling coordinates and column weights are precomputed. A wind along a grid axis (0, 90,
+180, 270 deg) puts every pupil pixel at the same sub-pixel offset from the screen nodes: the sample
+is a weighted sum of strided slices of the screen, whose two row terms are kept until the pupil
+crosses a screen row, so a step costs two vector operations on the pupil grid per layer. Other
+directions gather the four neighbours of each pixel (a few vector operations per layer). Now and
+then a layer extrudes one new row (a ~165 x 770 matrix-vector product at SOUL scale). The extrusion
+model is cached and shared by all layers.
 
 Screens are generated for r0 = 1 m (phase in rad at 500 nm) and scaled on output by
 ``r0_layer^(-5/6)``, with ``r0_layer = r0 * weight^(-3/5)``: the layers' Cn2 fractions add up to
@@ -216,12 +220,25 @@ def _fft_screen_rad(n_rows: int, n_cols: int, pixel_m: float, outer_scale_m: flo
     return screen + low - low.mean()
 
 
-class _LayerScreen:
-    """One layer's infinite screen: a row buffer, its position and its pupil sampling."""
+def _axis_slice(start: int, step: int, count: int) -> slice:
+    """``count`` indices ``start, start + step, ...`` as a slice (``step`` may be negative)."""
+    stop = start + step * count
+    return slice(start, stop if stop >= 0 else None, step)
 
-    def __init__(self, model: _AssematModel, pupil: Pupil, valid_x_px: np.ndarray, valid_y_px: np.ndarray,
+
+class _LayerScreen:
+    """One layer's infinite screen: a row buffer, its position and its pupil sampling.
+
+    The screen is sampled on the whole pupil grid (the caller zeroes the pixels outside the pupil).
+    Winds along the grid axes (0, 90, 180, 270 deg) map the grid onto screen nodes spaced by the
+    oversampling, with one sub-pixel row offset (and one column offset, 0 or 1/2) for every pixel: the
+    bilinear sample is then a weighted sum of strided slices of the row buffer. Other directions
+    gather the four neighbours of each pixel through precomputed index arrays.
+    """
+
+    def __init__(self, model: _AssematModel, pupil: Pupil, grid_x_px: np.ndarray, grid_y_px: np.ndarray,
                  direction_deg: float, rng: np.random.Generator) -> None:
-        """Screen for ``model``, sampled at valid pixels ``valid_x_px``, ``valid_y_px`` in screen pixels."""
+        """Screen for ``model``, sampled at the pupil grid's pixels ``grid_x_px``, ``grid_y_px`` (screen pixels)."""
         self.model = model
         self.rng = rng
         width = model.width
@@ -230,7 +247,9 @@ class _LayerScreen:
         self.flat = self.buffer.reshape(-1)
         self.noise = np.empty((0, width))
         self.noise_used = 0
-        self.x_px, self.y_px = valid_x_px, valid_y_px
+        self._compactions = 0          # buffer compactions so far (they move the rows)
+        self.n_pixels = pupil.n_pixels
+        self.x_px, self.y_px = grid_x_px.reshape(-1), grid_y_px.reshape(-1)
         # Rows the pupil window spans (any direction), plus the bilinear neighbour; even, so that
         # pixel centres fall on screen nodes at integer positions.
         self.extent_rows = model.oversampling * pupil.n_pixels + 2
@@ -243,26 +262,60 @@ class _LayerScreen:
             self._add_row()
         # Window start (float row index of the most downwind pixel), at the newest rows.
         self.position = float(self.filled - self.extent_rows - 2)
-        m = valid_x_px.size
+        n = pupil.n_pixels
+        m = n * n
         self._r = np.empty(m)
         self._i = np.empty(m, dtype=np.intp)
         self._v = [np.empty(m) for _ in range(4)]
         self._a = np.empty(m)
         self._b = np.empty(m)
+        self._grid_a = np.empty((n, n))
+        self._grid_b = np.empty((n, n))
+        self._outside = ~pupil.mask
+        self._cached_key: tuple[int, int] | None = None
         self.set_direction(direction_deg)
 
     def set_direction(self, direction_deg: float) -> None:
         """Rotate the sampling coordinates: u along the motion, w across it (in pixels)."""
+        self._cached_key = None
+        quarter = round(direction_deg / 90.0)
+        self.axis_aligned = abs(direction_deg - 90.0 * quarter) < 1e-9
+        if self.axis_aligned:
+            self._set_axis_aligned(quarter % 4)
+            return
         theta = math.radians(direction_deg)
         u = self.x_px * math.cos(theta) + self.y_px * math.sin(theta)
         w = -self.x_px * math.sin(theta) + self.y_px * math.cos(theta)
         half = self.extent_rows / 2
-        # Downwind pixels (large u) see older rows; rows grow with time.
+        # Downwind pixels (large u) see older rows; rows grow with time. (Clipping only touches the
+        # grid's corners outside the pupil.)
         self.base_rows = np.clip(half - u, 0.0, self.extent_rows - 1.0)
         cols = np.clip(w + (self.model.width - 1) / 2, 0.0, self.model.width - 1.000001)
         col0 = np.floor(cols)
         self.col_frac = cols - col0
         self.col0 = col0.astype(np.intp)
+
+    def _set_axis_aligned(self, quarter: int) -> None:
+        """Exact grid geometry for a wind along an axis: pixel (i, j) at x = o (j - h), y = o (i - h)."""
+        cos, sin = ((1, 0), (0, 1), (-1, 0), (0, -1))[quarter]
+        o, n = self.model.oversampling, self.n_pixels
+        centre = o * (n - 1) / 2                       # o h, an integer or a half-integer
+        # Screen row R = half - u + position, column C = w + (width - 1) / 2, affine in (i, j):
+        self._row0 = self.extent_rows / 2 + centre * (cos + sin)
+        col0 = (self.model.width - 1) / 2 + centre * (sin - cos)
+        self._col_int = int(math.floor(col0))
+        self._col_frac_uniform = col0 - self._col_int  # 0 or 1/2, the same for every pixel
+        # Row and column steps per grid row i and per grid column j.
+        self._row_steps = (-o * sin, -o * cos)
+        self._col_steps = (o * cos, -o * sin)
+
+    def _grid_view(self, row: int, col: int) -> np.ndarray:
+        """The screen nodes seen by the grid pixels, (n, n), for a window starting at ``row``, ``col``."""
+        n = self.n_pixels
+        (ri, rj), (ci, cj) = self._row_steps, self._col_steps
+        if ri == 0:         # rows follow j, columns follow i
+            return self.buffer[_axis_slice(row, rj, n), _axis_slice(col, ci, n)].T
+        return self.buffer[_axis_slice(row, ri, n), _axis_slice(col, cj, n)]
 
     def _add_row(self) -> None:
         """Extrude one row (compacting the buffer first if it is full)."""
@@ -272,6 +325,7 @@ class _LayerScreen:
             self.buffer[: self.keep_rows] = self.buffer[drop: self.filled]
             self.filled = self.keep_rows
             self.position -= drop
+            self._compactions += 1
         if self.noise_used == self.noise.shape[0]:
             self.noise = self.rng.standard_normal((_NOISE_BATCH_ROWS, width))
             self.noise_used = 0
@@ -290,7 +344,9 @@ class _LayerScreen:
             self._add_row()
 
     def sample(self, out: np.ndarray) -> np.ndarray:
-        """Bilinear sample of the screen (rad for r0 = 1 m) at the valid pupil pixels, into ``out``."""
+        """Bilinear sample of the screen (rad for r0 = 1 m) on the pupil grid, into ``out`` (n, n)."""
+        if self.axis_aligned:
+            return self._sample_axis_aligned(out)
         r, i, (v00, v01, v10, v11), a, b = self._r, self._i, self._v, self._a, self._b
         width = self.model.width
         np.add(self.base_rows, self.position, out=r)
@@ -311,8 +367,43 @@ class _LayerScreen:
         np.subtract(v11, v10, out=b)
         b *= fc
         b += v10
-        np.subtract(b, a, out=out)
-        out *= r
+        flat_out = out.reshape(-1)
+        np.subtract(b, a, out=flat_out)
+        flat_out *= r
+        flat_out += a
+        return out
+
+    def _sample_axis_aligned(self, out: np.ndarray) -> np.ndarray:
+        """The same bilinear formula on strided slices: one row fraction, one column fraction.
+
+        ``a`` (the column-interpolated upper row) and ``b - a`` change only when the window crosses a
+        screen row, every few frames: they are kept, zero outside the pupil, and a frame costs
+        ``out = (b - a) * row_frac + a``. (The slices are copied to contiguous arrays first: in numpy
+        a strided copy is ~5x cheaper than a strided arithmetic operation.)
+        """
+        start = self._row0 + self.position
+        row = math.floor(start)
+        row_frac = start - row
+        a, d = self._grid_a, self._grid_b
+        if self._cached_key != (row, self._compactions):
+            col, col_frac = self._col_int, self._col_frac_uniform
+            np.copyto(a, self._grid_view(row, col))
+            np.copyto(d, self._grid_view(row + 1, col))
+            if col_frac != 0.0:          # (with col_frac 0, a = v00 + 0 (v01 - v00) = v00 exactly)
+                right = out
+                np.copyto(right, self._grid_view(row, col + 1))
+                right -= a
+                right *= col_frac
+                a += right
+                np.copyto(right, self._grid_view(row + 1, col + 1))
+                right -= d
+                right *= col_frac
+                d += right
+            d -= a
+            np.copyto(a, 0.0, where=self._outside)
+            np.copyto(d, 0.0, where=self._outside)
+            self._cached_key = (row, self._compactions)
+        np.multiply(d, row_frac, out=out)
         out += a
         return out
 
@@ -371,8 +462,8 @@ class Atmosphere:
         oversampling = max(1, math.ceil(pupil.pixel_scale_m / MAX_SCREEN_PITCH_M - 1e-9))
         pitch_m = pupil.pixel_scale_m / oversampling
         self._pitch_m = pitch_m
-        x_px = pupil.x_m[pupil.mask] / pitch_m
-        y_px = pupil.y_m[pupil.mask] / pitch_m
+        x_px = pupil.x_m / pitch_m
+        y_px = pupil.y_m / pitch_m
         # Odd width: the strip's centre column is a node, like the pupil centre line.
         width = oversampling * n + _STRIP_MARGIN
         model = _assemat_model(width + 1 - width % 2, pitch_m, self.outer_scale_m, oversampling)
@@ -381,8 +472,9 @@ class Atmosphere:
             _LayerScreen(model, pupil, x_px, y_px, layer.wind_direction_deg, np.random.Generator(np.random.PCG64(s)))
             for layer, s in zip(self.layers, streams)
         ]
-        self._sum = np.empty(x_px.size)
-        self._tmp = np.empty(x_px.size)
+        self._outside = ~pupil.mask
+        self._map = np.zeros(pupil.mask.shape)     # OPD in nm on the grid, 0 outside the pupil
+        self._tmp = np.empty(pupil.mask.shape)
         self.set_seeing(seeing)
 
     @property
@@ -410,7 +502,7 @@ class Atmosphere:
         nm_per_rad = float(rad_to_nm(1.0))
         # Phase for r0 = 1 m scales as r0^(-5/6); r0_layer^(-5/6) = r0^(-5/6) weight^(1/2).
         self._gain_nm = [nm_per_rad * self._r0_m ** (-5 / 6) * math.sqrt(layer.weight) for layer in self.layers]
-        self._opd = self._compute()
+        self._compute()
 
     def set_wind(self, layer_index: int, speed_m_s: float, direction_deg: float) -> None:
         """Change one layer's wind live.
@@ -426,34 +518,43 @@ class Atmosphere:
         self.layers[layer_index] = TurbulentLayer(old.altitude_m, old.weight, speed, direction)
         if direction != old.wind_direction_deg:
             self._screens[layer_index].set_direction(direction)
-            self._opd = self._compute()
+            self._compute()
 
     def step(self) -> np.ndarray:
         """Advance one ``frame_time_s`` and return the OPD map in nm, shape (n_pixels, n_pixels).
 
         The map is a new array (0 outside the pupil mask), safe to keep.
         """
+        self.advance()
+        return self.opd_nm()
+
+    def advance(self) -> None:
+        """Advance one ``frame_time_s`` (read the new OPD with :meth:`opd_nm`)."""
         scale = self.frame_time_s / self._pitch_m
         for layer, screen in zip(self.layers, self._screens):
             screen.advance(layer.wind_speed_m_s * scale)
         self.frame += 1
-        self._opd = self._compute()
-        return self.opd_nm()
+        self._compute()
 
-    def opd_nm(self) -> np.ndarray:
-        """Current OPD map in nm without advancing (a new array, 0 outside the pupil mask)."""
-        opd = np.zeros(self.pupil.mask.shape)
-        opd[self.pupil.mask] = self._opd
-        return opd
+    def opd_nm(self, dtype: type = np.float64) -> np.ndarray:
+        """Current OPD map in nm without advancing (a new array of ``dtype``, 0 outside the pupil mask)."""
+        return self._map.astype(dtype)
 
     def _compute(self) -> np.ndarray:
-        """Sum of the layers at the valid pixels, in nm."""
-        total = self._sum
-        total[...] = 0.0
+        """Sum of the layers on the pupil grid in nm, 0 outside the pupil."""
+        total = self._map
+        first = True
         for gain, screen in zip(self._gain_nm, self._screens):
             if gain == 0.0:
                 continue
-            screen.sample(self._tmp)
-            self._tmp *= gain
-            total += self._tmp
+            layer = total if first else self._tmp     # (0 + x = x: the first layer goes straight in)
+            screen.sample(layer)
+            layer *= gain
+            if not first:
+                total += layer
+            first = False
+        if first:
+            total[...] = 0.0
+        if not all(screen.axis_aligned for screen in self._screens):
+            np.copyto(total, 0.0, where=self._outside)
         return total
