@@ -6,8 +6,8 @@ stages here, so that the physics is written once. Building is deterministic for 
 
 from __future__ import annotations
 
+import functools
 import logging
-from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -75,14 +75,39 @@ def mirror_geometry(config: SoulConfig) -> dict:
     return {"n_actuators": config.asm.n_actuators, "coupling": config.asm.coupling}
 
 
+def basis_description(config: SoulConfig) -> dict:
+    """What the KL basis depends on (the key of its calibration-cache entry)."""
+    return {"what": "kl_basis", "telescope": config.to_dict()["telescope"], "asm": mirror_geometry(config),
+            "n_modes": config.modes.n_modes, "outer_scale_m": config.atmosphere.outer_scale_m,
+            "modal_pupil": min(MODAL_PUPIL_PIXELS, config.pupil_pixels)}
+
+
+def interaction_description(config: SoulConfig) -> dict:
+    """What the interaction matrix depends on (the key of its calibration-cache entry)."""
+    description = {"what": "interaction", "model": "sh" if config.wfs.model == "shack_hartmann" else "pyramid",
+                   **{k: config.to_dict()[k] for k in ("telescope", "wfs")}, "asm": mirror_geometry(config),
+                   "n_modes": config.modes.n_modes, "outer_scale_m": config.atmosphere.outer_scale_m,
+                   "amplitude_nm": config.calibration.amplitude_nm}
+    description["wfs"] = {k: v for k, v in description["wfs"].items() if k != "model"}
+    return description
+
+
+def count_slopes(config: SoulConfig, pupil: Pupil) -> int:
+    """Length of the slope vector of the configured WFS, from its geometry alone (no optics built)."""
+    if config.wfs.model == "shack_hartmann":
+        return ShackHartmannWFS(pupil, n_subapertures=config.wfs.n_subapertures).n_slopes
+    return PyramidWFS.count_slopes(pupil, config.wfs.n_subapertures)
+
+
 def load_basis(config: SoulConfig, asm: AdaptiveSecondary, cache: CalibrationCache) -> ModalBasis:
-    """KL basis for the configuration, built on an 80-pixel grid and evaluated on the loop's grid."""
+    """KL basis for the configuration, built on an 80-pixel grid and evaluated on the loop's grid.
+
+    On the loop's grid the modes are kept as mirror shapes (``modes_to_commands`` and the sparse
+    influence functions): nothing of size pixels x modes is stored unless asked for.
+    """
     modal_pupil = Pupil(config.telescope.diameter_m, config.telescope.obscuration,
                         min(MODAL_PUPIL_PIXELS, config.pupil_pixels))
     r0 = r0_from_seeing(config.atmosphere.seeing_arcsec)
-    description = {"what": "kl_basis", "telescope": config.to_dict()["telescope"], "asm": mirror_geometry(config),
-                   "n_modes": config.modes.n_modes, "outer_scale_m": config.atmosphere.outer_scale_m,
-                   "modal_pupil": modal_pupil.n_pixels}
 
     def build() -> dict[str, np.ndarray]:
         log.info("building the KL basis (%d modes)", config.modes.n_modes)
@@ -91,17 +116,22 @@ def load_basis(config: SoulConfig, asm: AdaptiveSecondary, cache: CalibrationCac
         return {"modes_to_commands": basis.modes_to_commands, "variance_nm2_r0_1m": basis.variance_nm2}
 
     n = config.modes.n_modes
-    arrays = cache.get_or_build("kl_basis", description, build,
+    arrays = cache.get_or_build("kl_basis", basis_description(config), build,
                                 {"modes_to_commands": (asm.n_actuators, n), "variance_nm2_r0_1m": (n,)})
     m2c = arrays["modes_to_commands"]
-    modes_opd = 2.0 * asm.influence @ m2c
-    # Re-orthonormalise on the loop's grid (Cholesky keeps the modes' order and nesting).
-    gram = modes_opd.T @ modes_opd / asm.pupil.n_valid
+    opd_per_position = 2.0 * asm.influence_sparse
+    variance = arrays["variance_nm2_r0_1m"] * r0 ** (-5 / 3)
+    raw = ModalBasis(modes_to_commands=m2c, variance_nm2=variance, opd_per_position=opd_per_position)
+    positions_gram = raw.positions_gram
+    # Re-orthonormalise on the loop's grid (Cholesky keeps the modes' order and nesting): the Gram
+    # matrix of the modes' OPD is M^T (H^T H / n_pix) M, with H the (sparse) OPD per position.
+    gram = m2c.T @ (positions_gram @ m2c)
     lower = np.linalg.cholesky(gram)
     correction = np.linalg.inv(lower).T
-    return ModalBasis(modes_opd=modes_opd @ correction, modes_to_commands=m2c @ correction,
-                      variance_nm2=arrays["variance_nm2_r0_1m"] * r0 ** (-5 / 3),
-                      opd_per_position=2.0 * asm.influence)
+    basis = ModalBasis(modes_to_commands=m2c @ correction, variance_nm2=variance,
+                       opd_per_position=opd_per_position, pupil_mask=asm.pupil.mask)
+    basis.__dict__["positions_gram"] = positions_gram
+    return basis
 
 
 class WavefrontSensing:
@@ -127,20 +157,14 @@ class WavefrontSensing:
         else:
             self.pyramid = make_pyramid(config, pupil)
             sense = lambda opd: self.pyramid.measure(opd, self.photons)  # noqa: E731 - noiseless
-        description = {"what": "interaction", "model": "sh" if self.model == "shack_hartmann" else "pyramid",
-                       **{k: config.to_dict()[k] for k in ("telescope", "wfs")}, "asm": mirror_geometry(config),
-                       "n_modes": config.modes.n_modes, "outer_scale_m": config.atmosphere.outer_scale_m,
-                       "amplitude_nm": config.calibration.amplitude_nm}
-        description["wfs"] = {k: v for k, v in description["wfs"].items() if k != "model"}
         n_slopes = len(sense(np.zeros(pupil.mask.shape)))
         arrays = cache.get_or_build(
-            "interaction", description,
+            "interaction", interaction_description(config),
             lambda: {"interaction": interaction_matrix(sense, basis, pupil, config.calibration.amplitude_nm)},
             {"interaction": (n_slopes, basis.n_modes)})
         self.interaction = arrays["interaction"]
-        # Mirror positions -> modal coefficients of the OPD they make (exact projection).
-        self.positions_to_modes = np.ascontiguousarray(
-            basis.modes_opd.T @ (2.0 * asm.influence) / pupil.n_valid, dtype=np.float32)
+        # Mirror positions -> modal coefficients of the OPD they make (exact projection), float32.
+        self.positions_to_modes = basis.positions_to_modes
         if self.model == "fast":
             self.linear = LinearWFS(self.interaction, self.flat_slope_noise_std())
 
@@ -161,7 +185,7 @@ class WavefrontSensing:
             self.linear.set_noise(self.flat_slope_noise_std(magnitude_r))
 
     def residual_modes(self, turbulence_modes_nm: np.ndarray, positions_nm: np.ndarray) -> np.ndarray:
-        """Modal coefficients of turbulence minus mirror."""
+        """Modal coefficients of turbulence minus mirror (float64 if the turbulence modes are float64)."""
         return turbulence_modes_nm - self.positions_to_modes @ np.asarray(positions_nm, dtype=np.float32)
 
     def measure(self, turbulence_opd_map_nm: np.ndarray, positions_nm: np.ndarray, rng: np.random.Generator,
@@ -222,23 +246,66 @@ def make_science(config: SoulConfig, pupil: Pupil) -> ScienceCamera:
     return ScienceCamera(pupil, wavelength_nm=SCIENCE_BANDS_NM[config.science.band])
 
 
-@dataclass
 class SoulSystem:
-    """Every stage of the loop for one configuration."""
+    """Every stage of the loop for one configuration, each part built on first use.
 
-    config: SoulConfig
-    pupil: Pupil
-    asm: AdaptiveSecondary
-    basis: ModalBasis
-    wfs: WavefrontSensing
-    mirror: MirrorStage
-    cache: CalibrationCache = field(repr=False)
+    A process that runs one stage (a node) builds only what that stage uses: the turbulence source
+    the KL projection, the WFS its model and the interaction matrix, the controller the
+    reconstructor and M, the ASM the stiffness. :meth:`build` makes sure the calibration cache
+    holds the KL basis and the interaction matrix (building them if not), so that every process
+    of a run finds them there.
+
+    Attributes (built on first access): ``asm``, ``basis``, ``wfs``, ``interaction``, ``mirror``.
+    """
+
+    def __init__(self, config: SoulConfig, cache: CalibrationCache | None = None) -> None:
+        self.config = config
+        self.cache = cache or CalibrationCache(config.calibration.cache_dir or None)
+        self.pupil = make_pupil(config)
 
     @classmethod
     def build(cls, config: SoulConfig, cache: CalibrationCache | None = None) -> "SoulSystem":
-        cache = cache or CalibrationCache(config.calibration.cache_dir or None)
-        pupil = make_pupil(config)
-        asm = make_asm(config, pupil)
-        basis = load_basis(config, asm, cache)
-        wfs = WavefrontSensing(config, pupil, asm, basis, cache)
-        return cls(config, pupil, asm, basis, wfs, MirrorStage(config, asm), cache)
+        """The system for ``config``, its calibration in the cache (built now if missing)."""
+        system = cls(config, cache)
+        system.ensure_calibrated()
+        return system
+
+    def ensure_calibrated(self) -> None:
+        """Build the KL basis and the interaction matrix unless the cache has entries for them."""
+        cache = self.cache
+        for name, description in (("kl_basis", basis_description(self.config)),
+                                  ("interaction", interaction_description(self.config))):
+            if not cache.path(name, cache.key(description)).exists():
+                self.wfs                    # builds (and caches) the basis and the interaction matrix
+                return
+
+    def __repr__(self) -> str:
+        built = [name for name in ("asm", "basis", "wfs", "interaction", "mirror") if name in self.__dict__]
+        return f"SoulSystem(wfs model {self.config.wfs.model}, built: {', '.join(built) or 'nothing'})"
+
+    @functools.cached_property
+    def asm(self) -> AdaptiveSecondary:
+        return make_asm(self.config, self.pupil)
+
+    @functools.cached_property
+    def basis(self) -> ModalBasis:
+        return load_basis(self.config, self.asm, self.cache)
+
+    @functools.cached_property
+    def wfs(self) -> WavefrontSensing:
+        return WavefrontSensing(self.config, self.pupil, self.asm, self.basis, self.cache)
+
+    @functools.cached_property
+    def interaction(self) -> np.ndarray:
+        """The interaction matrix D, from the cache without building the WFS when it is there."""
+        if "wfs" not in self.__dict__:
+            shape = (count_slopes(self.config, self.pupil), self.config.modes.n_modes)
+            arrays = self.cache.load("interaction", self.cache.key(interaction_description(self.config)),
+                                     {"interaction": shape})
+            if arrays is not None:
+                return arrays["interaction"]
+        return self.wfs.interaction
+
+    @functools.cached_property
+    def mirror(self) -> MirrorStage:
+        return MirrorStage(self.config, self.asm)

@@ -16,9 +16,11 @@ the physics point of the paper: high spatial frequencies of the mirror shape cos
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 
 import numpy as np
+import scipy.sparse
 
 from soul_ao.errors import ConfigError, check_vector
 from soul_ao.physics.pupil import Pupil
@@ -53,9 +55,14 @@ def ring_layout(n_actuators: int, pupil_diameter_m: float, obscuration: float,
 class AdaptiveSecondary:
     """LBT672's geometry, influence functions on a pupil grid, stiffness matrix and limits.
 
+    The matrices are built on first use (a process that never needs one never pays for it):
+    ``influence_sparse`` (what the loop uses), ``influence`` (its dense copy, for calibration and
+    checks), ``stiffness_n_per_m``.
+
     Attributes:
         pupil: the grid on which influence functions are sampled.
         influence: (n_valid_pixels, n_actuators) surface in nm per nm of actuator position.
+        influence_sparse: the same, as a CSR matrix (each actuator reaches ~3.5 pitches).
         stiffness_n_per_m: (n_actuators, n_actuators) K in N/m; forces_n = K @ (positions_nm * 1e-9).
     """
 
@@ -66,27 +73,51 @@ class AdaptiveSecondary:
     force_limit_n: float = 1.0
     x_m: np.ndarray = field(init=False, repr=False)
     y_m: np.ndarray = field(init=False, repr=False)
-    influence: np.ndarray = field(init=False, repr=False)
-    stiffness_n_per_m: np.ndarray = field(init=False, repr=False)
-    _stiffness32: np.ndarray = field(init=False, repr=False)
-    _influence32: np.ndarray = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         if not 0 < self.coupling < 1:
             raise ConfigError(f"asm coupling must be in (0, 1), got {self.coupling}")
         self.x_m, self.y_m = ring_layout(self.n_actuators, self.pupil.diameter_m, self.pupil.obscuration)
-        pitch_m = self.pitch_m
-        # Gaussian influence functions: value `coupling` at one pitch.
-        alpha_per_m2 = np.log(1 / self.coupling) / pitch_m**2
+
+    @property
+    def _alpha_per_m2(self) -> float:
+        """Gaussian influence functions exp(-alpha r^2): value ``coupling`` at one pitch."""
+        return np.log(1 / self.coupling) / self.pitch_m**2
+
+    @functools.cached_property
+    def influence_sparse(self) -> scipy.sparse.csr_matrix:
+        """Influence functions (n_valid_pixels, n_actuators) as CSR, float64, built a block of pixels at a time."""
+        alpha_per_m2 = self._alpha_per_m2
         px, py = self.pupil.x_m[self.pupil.mask], self.pupil.y_m[self.pupil.mask]
-        d2 = (px[:, None] - self.x_m[None, :]) ** 2 + (py[:, None] - self.y_m[None, :]) ** 2
-        # Truncated where negligible: the far tails would be denormal numbers, slow in every MVM.
-        self.influence = np.where(d2 * alpha_per_m2 < INFLUENCE_CUTOFF, np.exp(-alpha_per_m2 * d2), 0.0)
-        stiffness = self._bending_stiffness(alpha_per_m2)
+        blocks = []
+        for start in range(0, px.size, 512):
+            d2 = (px[start:start + 512, None] - self.x_m[None, :]) ** 2 \
+                + (py[start:start + 512, None] - self.y_m[None, :]) ** 2
+            # Truncated where negligible: the far tails would be denormal numbers, slow in every MVM.
+            block = np.where(d2 * alpha_per_m2 < INFLUENCE_CUTOFF, np.exp(-alpha_per_m2 * d2), 0.0)
+            blocks.append(scipy.sparse.csr_matrix(block))
+        return scipy.sparse.vstack(blocks, format="csr")
+
+    @functools.cached_property
+    def influence(self) -> np.ndarray:
+        """Dense influence functions (n_valid_pixels, n_actuators), float64."""
+        return self.influence_sparse.toarray()
+
+    @functools.cached_property
+    def _influence32(self) -> scipy.sparse.csr_matrix:
+        """Hot-path copy of the influence functions (float32 CSR: ~5% of the entries are non-zero)."""
+        return self.influence_sparse.astype(np.float32)
+
+    @functools.cached_property
+    def stiffness_n_per_m(self) -> np.ndarray:
+        """K in N/m, (n_actuators, n_actuators), entries below 1e-9 of the largest set to 0."""
+        stiffness = self._bending_stiffness(self._alpha_per_m2)
         stiffness[np.abs(stiffness) < 1e-9 * np.abs(stiffness).max()] = 0.0
-        self.stiffness_n_per_m = stiffness
-        self._stiffness32 = self.stiffness_n_per_m.astype(np.float32)     # hot-path copies (float32 MVMs)
-        self._influence32 = self.influence.astype(np.float32)
+        return stiffness
+
+    @functools.cached_property
+    def _stiffness32(self) -> np.ndarray:
+        return self.stiffness_n_per_m.astype(np.float32)     # hot-path copy (float32 MVM)
 
     @property
     def pitch_m(self) -> float:
@@ -112,6 +143,10 @@ class AdaptiveSecondary:
         """Mirror surface on the valid pupil pixels in nm."""
         positions = check_vector("actuator positions", positions_nm, self.n_actuators)
         return (self._influence32 @ positions.astype(np.float32)).astype(np.float64)
+
+    def surface32_nm(self, positions_nm: np.ndarray) -> np.ndarray:
+        """Mirror surface on the valid pupil pixels in nm, float32 (float32 positions, no copy)."""
+        return self._influence32 @ np.asarray(positions_nm, dtype=np.float32)
 
     def opd_map_nm(self, positions_nm: np.ndarray) -> np.ndarray:
         """OPD map the WFS sees (twice the surface), shape of the pupil grid, 0 outside."""

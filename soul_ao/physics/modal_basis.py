@@ -17,8 +17,6 @@ modal coefficients (OPD nm): ``positions = M @ a``.
 from __future__ import annotations
 
 import functools
-from dataclasses import dataclass
-
 import numpy as np
 import scipy.sparse
 
@@ -37,36 +35,88 @@ def pupil_opd_covariance_nm2(pupil, r0_m: float, outer_scale_m: float) -> np.nda
     return table[rows[:, None] - rows[None, :] + n - 1, cols[:, None] - cols[None, :] + n - 1]
 
 
-@dataclass(frozen=True)
 class ModalBasis:
     """KL modes of the mirror.
 
     Attributes:
-        modes_opd: (n_valid_pixels, n_modes) OPD of each mode on the pupil, unit rms.
+        modes_opd: (n_valid_pixels, n_modes) OPD of each mode on the pupil, unit rms. Given, or (when
+            the modes are mirror shapes) ``opd_per_position @ modes_to_commands``, computed on first use.
         modes_to_commands: M, (n_actuators, n_modes) surface positions in nm per nm rms of OPD.
         variance_nm2: (n_modes,) turbulence variance of each mode (for the r0, L0 of the build).
+        opd_per_position: (n_valid_pixels, n_actuators) OPD per nm of actuator position (2 x the
+            influence functions), dense or sparse; None when the modes are not given as mirror shapes.
+        pupil_mask: the pupil grid's mask of valid pixels (for :meth:`project_map`), or None.
+
+    When the modes are mirror shapes, the projection goes through the (sparse) influence functions,
+    5x fewer operations than through ``modes_opd``, and nothing of size pixels x modes is stored.
     """
 
-    modes_opd: np.ndarray
-    modes_to_commands: np.ndarray
-    variance_nm2: np.ndarray
-    opd_per_position: np.ndarray | None = None   # (n_valid_pixels, n_actuators): 2 x influence functions
-
-    # When the modes are mirror shapes, modes_opd = opd_per_position @ modes_to_commands, so the
-    # projection can go through the (sparse) influence functions: 5x fewer operations.
+    def __init__(self, modes_opd: np.ndarray | None = None, modes_to_commands: np.ndarray | None = None,
+                 variance_nm2: np.ndarray | None = None, opd_per_position=None,
+                 pupil_mask: np.ndarray | None = None) -> None:
+        if modes_to_commands is None or variance_nm2 is None:
+            raise ConfigError("ModalBasis needs modes_to_commands and variance_nm2")
+        if modes_opd is None and opd_per_position is None:
+            raise ConfigError("ModalBasis needs modes_opd or opd_per_position")
+        if modes_opd is not None:
+            self.__dict__["modes_opd"] = modes_opd
+        self.modes_to_commands = modes_to_commands
+        self.variance_nm2 = variance_nm2
+        self.opd_per_position = opd_per_position
+        self.pupil_mask = pupil_mask
+        self.grid_index = None if pupil_mask is None else np.flatnonzero(pupil_mask)
 
     @property
     def n_modes(self) -> int:
-        return self.modes_opd.shape[1]
+        return self.modes_to_commands.shape[1]
+
+    @property
+    def n_pixels(self) -> int:
+        """Valid pupil pixels the modes are sampled on."""
+        source = self.opd_per_position if self.opd_per_position is not None else self.modes_opd
+        return source.shape[0]
+
+    @functools.cached_property
+    def modes_opd(self) -> np.ndarray:
+        return np.asarray(self.opd_per_position @ self.modes_to_commands)
 
     @functools.cached_property
     def _projection(self) -> tuple:
         """float32 operators of :meth:`project` (float32 halves the cost of these memory-bound MVMs)."""
-        n_pix = self.modes_opd.shape[0]
+        n_pix = self.n_pixels
         if self.opd_per_position is None:
             return (np.ascontiguousarray(self.modes_opd.T / n_pix, dtype=np.float32),)
-        influence_t = scipy.sparse.csr_matrix(self.opd_per_position.T.astype(np.float32))
+        influence_t = scipy.sparse.csr_matrix(self.opd_per_position.T, dtype=np.float32)
         return (np.ascontiguousarray(self.modes_to_commands.T / n_pix, dtype=np.float32), influence_t)
+
+    @functools.cached_property
+    def _map_projection(self) -> tuple:
+        """:meth:`project_map`'s operators: the sparse one takes the whole grid (no gather of the valid pixels)."""
+        operators = self._projection
+        if len(operators) == 1 or self.grid_index is None:
+            return ()
+        influence_t = operators[1]
+        columns = self.grid_index[influence_t.indices]      # increasing with the valid pixel: same order
+        on_grid = scipy.sparse.csr_matrix((influence_t.data, columns, influence_t.indptr),
+                                          shape=(influence_t.shape[0], self.pupil_mask.size))
+        return (operators[0], on_grid)
+
+    @functools.cached_property
+    def positions_gram(self) -> np.ndarray:
+        """``opd_per_position.T @ opd_per_position / n_pix``, (n_actuators, n_actuators), float64."""
+        h = self.opd_per_position
+        gram = h.T @ h
+        return (gram.toarray() if scipy.sparse.issparse(gram) else np.asarray(gram)) / self.n_pixels
+
+    @functools.cached_property
+    def positions_to_modes(self) -> np.ndarray:
+        """float32 (n_modes, n_actuators): modal coefficients of the OPD that actuator positions make.
+
+        The exact projection ``modes_opd.T @ opd_per_position / n_pix = M.T @ gram`` of mirror shapes.
+        """
+        if self.opd_per_position is None:
+            raise ConfigError("positions_to_modes needs the modes as mirror shapes (opd_per_position)")
+        return np.ascontiguousarray(self.modes_to_commands.T @ self.positions_gram, dtype=np.float32)
 
     def project(self, opd_vector_nm: np.ndarray) -> np.ndarray:
         """Modal coefficients (nm rms, float64) of an OPD given on the valid pupil pixels."""
@@ -75,6 +125,17 @@ class ModalBasis:
         if len(operators) == 2:
             opd = operators[1] @ opd
         return (operators[0] @ opd).astype(np.float64)
+
+    def project_map(self, opd_map_nm: np.ndarray) -> np.ndarray:
+        """Modal coefficients (nm rms, float32) of a float32 OPD map on the pupil grid, 0 outside the pupil.
+
+        The same numbers as ``project(map[mask])`` rounded to float32, without the gather.
+        """
+        operators = self._map_projection
+        opd = np.asarray(opd_map_nm, dtype=np.float32)
+        if not operators:
+            return self.project(opd.reshape(-1)[self.grid_index]).astype(np.float32)
+        return operators[0] @ (operators[1] @ opd.reshape(-1))
 
     def opd(self, coefficients_nm: np.ndarray) -> np.ndarray:
         """OPD on the valid pupil pixels of the given modal coefficients."""

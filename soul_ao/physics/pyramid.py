@@ -175,7 +175,7 @@ class PyramidWFS:
         self._field = np.zeros((n_fft, n_fft), dtype=np.complex64)
 
         # Valid sub-apertures: illuminated fraction of the pupil geometry.
-        fraction = pupil.mask.reshape(n_subapertures, p, n_subapertures, p).mean(axis=(1, 3))
+        fraction = self.illuminated_fractions(pupil, n_subapertures)
         self.illuminated_fraction = fraction
         self.valid_subapertures = fraction >= valid_threshold
         self.n_valid_subapertures = int(self.valid_subapertures.sum())
@@ -199,6 +199,17 @@ class PyramidWFS:
 
         self._reference_slopes = np.zeros(self.n_slopes)
         self._reference_slopes = self.slopes(self.intensity(np.zeros(pupil.mask.shape), 1.0))
+
+    @staticmethod
+    def illuminated_fractions(pupil: Pupil, n_subapertures: int) -> np.ndarray:
+        """Illuminated fraction of each sub-aperture, (n_subapertures, n_subapertures)."""
+        p = pupil.n_pixels // n_subapertures
+        return pupil.mask.reshape(n_subapertures, p, n_subapertures, p).mean(axis=(1, 3))
+
+    @classmethod
+    def count_slopes(cls, pupil: Pupil, n_subapertures: int, valid_threshold: float = 0.5) -> int:
+        """Slopes of a pyramid of this geometry (2 per valid sub-aperture), without building its optics."""
+        return 2 * int((cls.illuminated_fractions(pupil, n_subapertures) >= valid_threshold).sum())
 
     # -- optics ------------------------------------------------------------------------------------
 
