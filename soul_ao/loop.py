@@ -121,8 +121,7 @@ class LockstepLoop:
         result = FrameResult(turbulence, mirror, wfs, rtc, applied)
         self.stats.add(result)
         if k >= self.stats.start_frame and (k - self.stats.start_frame) % self.config.science.psf_every_frames == 0:
-            residual = turbulence.opd_nm.astype(np.float64) - self.asm.opd_map_nm(mirror.positions_nm)
-            self.science.add(residual)
+            self.science.add(self.asm.residual_nm(turbulence.opd_nm, mirror.positions_nm))
         self.frame += 1
         return result
 

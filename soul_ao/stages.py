@@ -17,6 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from soul_ao.errors import ShapeError
 from soul_ao.physics.asm import LimitReport
 from soul_ao.physics.controller import ModalController
 from soul_ao.physics.science import marechal_strehl, SCIENCE_BANDS_NM
@@ -57,10 +58,9 @@ class TurbulenceStage:
 
     def step(self) -> TurbulenceFrame:
         frame = self.atmosphere.frame
-        opd = self.atmosphere.step()
-        opd[~self.system.pupil.mask] = 0.0
-        modes = self.system.basis.project(opd[self.system.pupil.mask])
-        return TurbulenceFrame(frame, transported(opd), transported(modes))
+        self.atmosphere.advance()
+        opd = self.atmosphere.opd_nm(np.float32)            # 0 outside the pupil
+        return TurbulenceFrame(frame, opd, self.system.basis.project_map(opd))
 
 
 @dataclass(frozen=True)
@@ -86,17 +86,23 @@ class WfsStage:
     def measure(self, turbulence: TurbulenceFrame, positions_nm: np.ndarray) -> WfsFrame:
         """Measure one frame; ``positions_nm`` is the mirror of the same frame (float32 from the ASM)."""
         wfs, mask = self.system.wfs, self.system.pupil.mask
-        opd = turbulence.opd_nm.astype(np.float64)
+        if turbulence.opd_nm.shape != mask.shape:
+            raise ShapeError(f"turbulence OPD map: expected shape {mask.shape}, got {turbulence.opd_nm.shape}")
+        positions = np.asarray(positions_nm, dtype=np.float32)
         turbulence_modes = turbulence.modes_nm.astype(np.float64)
-        positions = np.asarray(positions_nm, dtype=np.float64)
         residual_modes = wfs.residual_modes(turbulence_modes, positions)
-        slopes = wfs.measure(opd, positions, self.rng, residual_modes_nm=residual_modes)
-        vector = opd[mask]
+        residual32 = transported(residual_modes)
+        if wfs.model == "fast":         # the linear model works on the residual's modal coefficients
+            slopes = wfs.linear.measure_modes32(residual32, self.rng)
+        else:
+            slopes = transported(wfs.measure(turbulence.opd_nm.astype(np.float64), positions.astype(np.float64),
+                                             self.rng))
+        vector = turbulence.opd_nm[mask].astype(np.float64)
         piston_free = vector - vector.mean()
         fitting = max(float(piston_free @ piston_free) / vector.size - float(turbulence_modes @ turbulence_modes), 0.0)
         rms = float(np.sqrt(residual_modes @ residual_modes + fitting))
         detector = None if wfs.last_frame is None else transported(wfs.last_frame)
-        return WfsFrame(turbulence.frame, transported(slopes), detector, transported(residual_modes), rms,
+        return WfsFrame(turbulence.frame, slopes, detector, residual32, rms,
                         marechal_strehl(rms, self.science_wavelength_nm))
 
 
@@ -115,12 +121,12 @@ class ControllerStage:
 
     def __init__(self, system: SoulSystem, controller: ModalController | None = None) -> None:
         self.system = system
-        self.controller = controller or make_controller(system.config, system.basis, system.wfs.interaction)
+        self.controller = controller or make_controller(system.config, system.basis, system.interaction)
 
     def step(self, frame: int, slopes: np.ndarray) -> ControllerFrame:
-        commands = self.controller.step(np.asarray(slopes, dtype=np.float64))
+        commands = self.controller.step32(slopes)
         return ControllerFrame(frame, transported(self.controller.modal_measurement),
-                               transported(self.controller.modal_command), transported(commands))
+                               transported(self.controller.modal_command), commands)
 
 
 @dataclass(frozen=True)
@@ -151,7 +157,16 @@ class AsmStage:
 
     def opd_map_nm(self, positions_nm: np.ndarray) -> np.ndarray:
         """The mirror's OPD as the WFS sees it (float32 map)."""
-        return transported(self.system.asm.opd_map_nm(np.asarray(positions_nm, dtype=np.float64)))
+        surface = self.system.asm.surface32_nm(positions_nm)
+        opd = np.zeros(self.system.pupil.mask.shape, dtype=np.float32)
+        opd[self.system.pupil.mask] = surface * np.float32(2.0)
+        return opd
+
+    def residual_nm(self, turbulence_opd_nm: np.ndarray, positions_nm: np.ndarray) -> np.ndarray:
+        """Turbulence OPD minus the mirror's, on the valid pupil pixels, float64 (float32 inputs)."""
+        mask = self.system.pupil.mask
+        surface = self.system.asm.surface32_nm(positions_nm)
+        return turbulence_opd_nm[mask].astype(np.float64) - 2.0 * surface.astype(np.float64)
 
     @property
     def loop_opened_at_frame(self) -> int | None:

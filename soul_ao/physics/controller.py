@@ -314,6 +314,10 @@ class ModalController:
             ShapeError: ``slopes`` is not a vector of ``n_slopes`` values.
             NonFiniteError: ``slopes`` holds NaN or infinity (the state is left unchanged).
         """
+        return self.step32(slopes).astype(np.float64)
+
+    def step32(self, slopes: np.ndarray) -> np.ndarray:
+        """:meth:`step` with the commands in float32, as the MVM makes them (a new array)."""
         s = np.asarray(slopes, dtype=np.float32)
         if s.shape != (self.n_slopes,):
             raise ShapeError(f"slopes: expected shape ({self.n_slopes},), got {s.shape}")
@@ -326,7 +330,7 @@ class ModalController:
             self._command += self._effective_gain * self._measurement
             # Uncontrolled modes stay at 0 (their g is 0; f m decays, but keep them exactly 0).
             self._command[self._n_controlled :] = 0.0
-        return (self._m2c @ self._command.astype(np.float32)).astype(np.float64)
+        return self._m2c @ self._command.astype(np.float32)
 
     def reset(self) -> None:
         """Zero the modal command ``m`` (and the last measurement)."""

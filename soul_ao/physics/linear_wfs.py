@@ -53,3 +53,18 @@ class LinearWFS:
         if rng is not None:
             slopes += self.slope_noise_std * rng.standard_normal(self.n_slopes)
         return slopes
+
+    def measure_modes32(self, residual_modes_nm: np.ndarray, rng: np.random.Generator | None = None) -> np.ndarray:
+        """:meth:`measure_modes` for float32 coefficients, slopes rounded to float32 (the same numbers)."""
+        a = np.asarray(residual_modes_nm, dtype=np.float32)
+        if a.shape != (self.n_modes,):
+            raise ShapeError(f"residual modal coefficients: expected {self.n_modes} values, got shape {a.shape}")
+        if not np.isfinite(a).all():
+            check_vector("residual modal coefficients", a, self.n_modes)      # raises, naming the index
+        slopes = self._interaction32 @ a
+        if rng is None:
+            return slopes
+        noise = rng.standard_normal(self.n_slopes)
+        noise *= self.slope_noise_std
+        noise += slopes
+        return noise.astype(np.float32)
