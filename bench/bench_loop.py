@@ -99,6 +99,19 @@ def loop_mvms(system: SoulSystem, loop: LockstepLoop) -> list[tuple[str, object,
     return mvms
 
 
+def mvm_chain_ms(mvms: list[tuple[str, object, np.ndarray, float]], frames: int) -> float:
+    """ms per frame of the loop's MVMs called in loop order, each at its rate per frame, and nothing else."""
+    due = [0.0] * len(mvms)
+    start = time.perf_counter()
+    for _ in range(frames):
+        for k, (_, operator, vector, per_frame) in enumerate(mvms):
+            due[k] += per_frame
+            while due[k] >= 1.0 - 1e-9:
+                operator @ vector
+                due[k] -= 1.0
+    return (time.perf_counter() - start) * 1e3 / frames
+
+
 def compare_fps(path: str, overrides: list[str], frames: int, rounds: int) -> tuple[list[float], list[float]]:
     """Alternate runs of the in-process loop: this checkout, then ``path``'s; frames/s of each."""
     here = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -154,6 +167,9 @@ def bench_model(model: str, frames: int, compare: str | None, rounds: int) -> No
         print(f"    {name:<34} {shape:>9}{sparse}: {ms:.4f} ms{every}")
     print(f"  sum of the MVMs alone: {mvm_total:.3f} ms/frame; in-process loop / MVM sum = "
           f"{1e3 / fps / mvm_total:.2f}")
+    chain = mvm_chain_ms(mvms, frames)
+    print(f"  the same MVMs in loop order, nothing else (matrices leave the cache as in the loop): "
+          f"{chain:.3f} ms/frame; in-process loop / MVM chain = {1e3 / fps / chain:.2f}")
     if compare:
         here, there = compare_fps(compare, OVERRIDES[model], frames, rounds)
         print(f"  in-process frames/s, alternating runs: this checkout {np.median(here):.0f} "

@@ -200,13 +200,25 @@ def _fft_screen_rad(n_rows: int, n_cols: int, pixel_m: float, outer_scale_m: flo
     def psd(fx: np.ndarray, fy: np.ndarray) -> np.ndarray:
         return 0.023 * (fx**2 + fy**2 + outer_scale_m**-2) ** (-11 / 6)
 
+    # In place where possible, to keep the peak memory low (~4 n x n float64 arrays): the same numbers as
+    # amplitude = sqrt(psd(fx, fy)) / size, ifft2((noise[0] + 1j noise[1]) * amplitude).
     freq = np.fft.fftfreq(n, pixel_m)
-    fx, fy = np.meshgrid(freq, freq)
-    amplitude = np.sqrt(psd(fx, fy)) / size_m
+    amplitude = freq[:, None] ** 2 + freq[None, :] ** 2
+    amplitude += outer_scale_m**-2
+    np.power(amplitude, -11 / 6, out=amplitude)
+    amplitude *= 0.023
+    np.sqrt(amplitude, out=amplitude)
+    amplitude /= size_m
     amplitude[0, 0] = 0.0
-    noise = rng.standard_normal((2, n, n))
-    screen = np.fft.ifft2((noise[0] + 1j * noise[1]) * amplitude).real * n * n
-    screen = screen[:n_rows, :n_cols]
+    field = np.empty((n, n), dtype=np.complex128)
+    field.real = rng.standard_normal((n, n))
+    field.imag = rng.standard_normal((n, n))
+    field.real *= amplitude
+    field.imag *= amplitude
+    del amplitude
+    field = np.fft.ifft2(field)        # (not in place: numpy's ifft2 with out=its input is wrong)
+    screen = field.real[:n_rows, :n_cols] * n * n
+    del field
     y, x = np.mgrid[:n_rows, :n_cols] * pixel_m
     low = np.zeros_like(screen)
     for level in range(1, 4):
