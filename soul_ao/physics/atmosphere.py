@@ -283,8 +283,9 @@ class _LayerScreen:
         self._b = np.empty(m)
         self._grid_a = np.empty((n, n))
         self._grid_b = np.empty((n, n))
+        self._scratch = np.empty((n, n))
         self._outside = ~pupil.mask
-        self._cached_key: tuple[int, int] | None = None
+        self._cached_key: tuple | None = None
         self.set_direction(direction_deg)
 
     def set_direction(self, direction_deg: float) -> None:
@@ -386,38 +387,51 @@ class _LayerScreen:
         return out
 
     def _sample_axis_aligned(self, out: np.ndarray) -> np.ndarray:
-        """The same bilinear formula on strided slices: one row fraction, one column fraction.
+        """The axis-aligned sample ``(b - a) * row_frac + a`` (see :meth:`axis_terms`)."""
+        row_frac, _ = self.axis_terms(self._grid_a, self._grid_b, 1.0)
+        np.multiply(self._grid_b, row_frac, out=out)
+        out += self._grid_a
+        return out
 
-        ``a`` (the column-interpolated upper row) and ``b - a`` change only when the window crosses a
-        screen row, every few frames: they are kept, zero outside the pupil, and a frame costs
-        ``out = (b - a) * row_frac + a``. (The slices are copied to contiguous arrays first: in numpy
-        a strided copy is ~5x cheaper than a strided arithmetic operation.)
+    def axis_terms(self, a: np.ndarray, d: np.ndarray, gain: float) -> tuple[float, bool]:
+        """Bilinear terms of an axis-aligned sample, ``sample = d * row_frac + a``, scaled by ``gain``.
+
+        ``a`` is the column-interpolated upper row of the window, ``d`` the lower one minus ``a``,
+        both on the pupil grid (any shape of n x n values), 0 outside the pupil. They change only
+        when the window crosses a screen row (every few frames), so they are rebuilt only then: the
+        caller keeps them between frames. Returns the row fraction and whether they were rebuilt.
+        (The slices are copied to contiguous arrays first: in numpy a strided copy is ~5x cheaper
+        than a strided arithmetic operation.)
         """
         start = self._row0 + self.position
         row = math.floor(start)
         row_frac = start - row
-        a, d = self._grid_a, self._grid_b
-        if self._cached_key != (row, self._compactions):
-            col, col_frac = self._col_int, self._col_frac_uniform
-            np.copyto(a, self._grid_view(row, col))
-            np.copyto(d, self._grid_view(row + 1, col))
-            if col_frac != 0.0:          # (with col_frac 0, a = v00 + 0 (v01 - v00) = v00 exactly)
-                right = out
-                np.copyto(right, self._grid_view(row, col + 1))
-                right -= a
-                right *= col_frac
-                a += right
-                np.copyto(right, self._grid_view(row + 1, col + 1))
-                right -= d
-                right *= col_frac
-                d += right
-            d -= a
-            np.copyto(a, 0.0, where=self._outside)
-            np.copyto(d, 0.0, where=self._outside)
-            self._cached_key = (row, self._compactions)
-        np.multiply(d, row_frac, out=out)
-        out += a
-        return out
+        key = (row, self._compactions, gain, a.__array_interface__["data"][0])
+        if self._cached_key == key:
+            return row_frac, False
+        n = self.n_pixels
+        a2, d2 = a.reshape(n, n), d.reshape(n, n)
+        col, col_frac = self._col_int, self._col_frac_uniform
+        np.copyto(a2, self._grid_view(row, col))
+        np.copyto(d2, self._grid_view(row + 1, col))
+        if col_frac != 0.0:          # (with col_frac 0, a = v00 + 0 (v01 - v00) = v00 exactly)
+            right = self._scratch
+            np.copyto(right, self._grid_view(row, col + 1))
+            right -= a2
+            right *= col_frac
+            a2 += right
+            np.copyto(right, self._grid_view(row + 1, col + 1))
+            right -= d2
+            right *= col_frac
+            d2 += right
+        d2 -= a2
+        np.copyto(a2, 0.0, where=self._outside)
+        np.copyto(d2, 0.0, where=self._outside)
+        if gain != 1.0:
+            a2 *= gain
+            d2 *= gain
+        self._cached_key = key
+        return row_frac, True
 
 
 class Atmosphere:
@@ -487,6 +501,13 @@ class Atmosphere:
         self._outside = ~pupil.mask
         self._map = np.zeros(pupil.mask.shape)     # OPD in nm on the grid, 0 outside the pupil
         self._tmp = np.empty(pupil.mask.shape)
+        # Kept bilinear terms of the axis-aligned layers (see _compute), one row per layer.
+        n_layers, n_grid = len(self.layers), pupil.mask.size
+        self._a_terms = np.zeros((n_layers, n_grid))
+        self._d_terms = np.zeros((n_layers, n_grid))
+        self._a_sum = np.zeros(n_grid)
+        self._fractions = np.zeros(n_layers)
+        self._in_terms = [False] * n_layers
         self.set_seeing(seeing)
 
     @property
@@ -553,20 +574,38 @@ class Atmosphere:
         return self._map.astype(dtype)
 
     def _compute(self) -> np.ndarray:
-        """Sum of the layers on the pupil grid in nm, 0 outside the pupil."""
+        """Sum of the layers on the pupil grid in nm, 0 outside the pupil.
+
+        Axis-aligned layers: ``sum_l g_l (d_l f_l + a_l)`` as one matrix-vector product of the
+        kept terms ``g_l d_l`` (a layers x pixels matrix) with the row fractions ``f_l``, plus the
+        kept sum of the ``g_l a_l``. Other layers are sampled and added one by one.
+        """
         total = self._map
-        first = True
-        for gain, screen in zip(self._gain_nm, self._screens):
-            if gain == 0.0:
-                continue
-            layer = total if first else self._tmp     # (0 + x = x: the first layer goes straight in)
-            screen.sample(layer)
-            layer *= gain
-            if not first:
-                total += layer
-            first = False
-        if first:
-            total[...] = 0.0
-        if not all(screen.axis_aligned for screen in self._screens):
+        flat = total.reshape(-1)
+        changed = False
+        general = []
+        for k, (gain, screen) in enumerate(zip(self._gain_nm, self._screens)):
+            if screen.axis_aligned and gain != 0.0:
+                self._fractions[k], rebuilt = screen.axis_terms(self._a_terms[k], self._d_terms[k], gain)
+                changed |= rebuilt or not self._in_terms[k]
+                self._in_terms[k] = True
+            else:
+                if self._in_terms[k]:          # left the terms (direction or gain changed)
+                    self._a_terms[k] = 0.0
+                    self._d_terms[k] = 0.0
+                    self._fractions[k] = 0.0
+                    self._in_terms[k] = False
+                    changed = True
+                if gain != 0.0:
+                    general.append((gain, screen))
+        if changed:
+            np.sum(self._a_terms, axis=0, out=self._a_sum)
+        np.dot(self._fractions, self._d_terms, out=flat)
+        flat += self._a_sum
+        for gain, screen in general:
+            screen.sample(self._tmp)
+            self._tmp *= gain
+            total += self._tmp
+        if general:
             np.copyto(total, 0.0, where=self._outside)
         return total
