@@ -58,6 +58,8 @@ _FULL_ROWS = 4
 _TAIL_WIDTHS = 4
 # Rows drawn ahead of need between compactions of the row buffer (a memmove of the kept rows).
 _HEADROOM_ROWS = 512
+# Rows extruded at once when a layer needs a new one (the extrusion matrix then stays in cache).
+_EXTRUDE_AHEAD_ROWS = 8
 # Gaussian deviates drawn per batch (rows' worth), so that a step rarely calls the generator.
 _NOISE_BATCH_ROWS = 256
 # Columns of margin around the pupil disc in the screen strip (bilinear neighbours + rounding).
@@ -351,10 +353,17 @@ class _LayerScreen:
         self.filled += 1
 
     def advance(self, shift_px: float) -> None:
-        """Move the screen by ``shift_px`` pixels along its axis, extruding rows as needed."""
+        """Move the screen by ``shift_px`` pixels along its axis, extruding rows as needed.
+
+        Rows are extruded ``_EXTRUDE_AHEAD_ROWS`` at a time, while the extrusion matrix is in cache
+        (a row's values do not depend on when it is extruded: the same rows, the same noise stream).
+        """
         self.position += shift_px
-        while self.position + self.extent_rows + 1 > self.filled - 1:
-            self._add_row()
+        if self.position + self.extent_rows + 1 > self.filled - 1:
+            for _ in range(_EXTRUDE_AHEAD_ROWS):
+                self._add_row()
+            while self.position + self.extent_rows + 1 > self.filled - 1:
+                self._add_row()
 
     def sample(self, out: np.ndarray) -> np.ndarray:
         """Bilinear sample of the screen (rad for r0 = 1 m) on the pupil grid, into ``out`` (n, n)."""
