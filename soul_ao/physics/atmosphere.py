@@ -397,25 +397,26 @@ class _LayerScreen:
 
     def _sample_axis_aligned(self, out: np.ndarray) -> np.ndarray:
         """The axis-aligned sample ``(b - a) * row_frac + a`` (see :meth:`axis_terms`)."""
-        row_frac, _ = self.axis_terms(self._grid_a, self._grid_b, 1.0)
+        row_frac, _ = self.axis_terms(self._grid_a, self._grid_b, 1.0, "own")
         np.multiply(self._grid_b, row_frac, out=out)
         out += self._grid_a
         return out
 
-    def axis_terms(self, a: np.ndarray, d: np.ndarray, gain: float) -> tuple[float, bool]:
+    def axis_terms(self, a: np.ndarray, d: np.ndarray, gain: float, slot: object) -> tuple[float, bool]:
         """Bilinear terms of an axis-aligned sample, ``sample = d * row_frac + a``, scaled by ``gain``.
 
         ``a`` is the column-interpolated upper row of the window, ``d`` the lower one minus ``a``,
         both on the pupil grid (any shape of n x n values), 0 outside the pupil. They change only
         when the window crosses a screen row (every few frames), so they are rebuilt only then: the
-        caller keeps them between frames. Returns the row fraction and whether they were rebuilt.
+        caller keeps them between frames, in the arrays it names ``slot`` (the same slot, the same
+        arrays). Returns the row fraction and whether they were rebuilt.
         (The slices are copied to contiguous arrays first: in numpy a strided copy is ~5x cheaper
         than a strided arithmetic operation.)
         """
         start = self._row0 + self.position
         row = math.floor(start)
         row_frac = start - row
-        key = (row, self._compactions, gain, a.__array_interface__["data"][0])
+        key = (row, self._compactions, gain, slot)
         if self._cached_key == key:
             return row_frac, False
         n = self.n_pixels
@@ -595,7 +596,7 @@ class Atmosphere:
         general = []
         for k, (gain, screen) in enumerate(zip(self._gain_nm, self._screens)):
             if screen.axis_aligned and gain != 0.0:
-                self._fractions[k], rebuilt = screen.axis_terms(self._a_terms[k], self._d_terms[k], gain)
+                self._fractions[k], rebuilt = screen.axis_terms(self._a_terms[k], self._d_terms[k], gain, k)
                 changed |= rebuilt or not self._in_terms[k]
                 self._in_terms[k] = True
             else:

@@ -87,7 +87,8 @@ class ScienceCamera:
         self.wavelength_nm = _check_wavelength(wavelength_nm)
         self.padding = int(padding)
         self.n_fft = self.padding * pupil.n_pixels
-        self._rows, self._cols = np.nonzero(pupil.mask)
+        self._valid_index = np.flatnonzero(pupil.mask)
+        self._field_valid = np.empty(pupil.n_valid, dtype=np.complex128)
         self._field = np.zeros((pupil.n_pixels, pupil.n_pixels), dtype=np.complex128)   # zero-padded by the FFT
         # Peak of the diffraction-limited PSF, |sum of the pupil field|^2, at the zero frequency.
         self._peak_norm = float(pupil.n_valid) ** 2
@@ -112,11 +113,17 @@ class ScienceCamera:
     def _psf_fft_order(self, residual_opd_map_nm: np.ndarray) -> np.ndarray:
         """The PSF in FFT order (the optical axis at [0, 0]); the long exposure accumulates it so."""
         phase = (2 * np.pi / self.wavelength_nm) * _pupil_opd(residual_opd_map_nm, self.pupil)
-        self._field[self._rows, self._cols] = np.exp(1j * phase)
+        field = self._field_valid
+        np.cos(phase, out=field.real)            # exp(i phase), as np.exp computes it
+        np.sin(phase, out=field.imag)
+        self._field.reshape(-1)[self._valid_index] = field
         # The 2-D FFT of the zero-padded field, one axis at a time: the padding rows are left out of
         # the first pass (the same numbers as numpy's fft2 of the padded field, in ~40% of the time).
         spectrum = scipy.fft.fft(scipy.fft.fft(self._field, n=self.n_fft, axis=1), n=self.n_fft, axis=0)
-        return (spectrum.real**2 + spectrum.imag**2) / self._peak_norm
+        psf = spectrum.real**2
+        psf += spectrum.imag**2
+        psf /= self._peak_norm
+        return psf
 
     def perfect_psf(self) -> np.ndarray:
         """Diffraction-limited PSF (flat residual), peak 1 at :attr:`centre`."""
