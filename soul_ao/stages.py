@@ -81,6 +81,7 @@ class WfsStage:
     def __init__(self, system: SoulSystem) -> None:
         self.system = system
         self.rng = noise_rng(system.config.seed)
+        self.valid_index = np.flatnonzero(system.pupil.mask)
         self.science_wavelength_nm = SCIENCE_BANDS_NM[system.config.science.band]
 
     def measure(self, turbulence: TurbulenceFrame, positions_nm: np.ndarray) -> WfsFrame:
@@ -97,9 +98,9 @@ class WfsStage:
         else:
             slopes = transported(wfs.measure(turbulence.opd_nm.astype(np.float64), positions.astype(np.float64),
                                              self.rng))
-        vector = turbulence.opd_nm[mask].astype(np.float64)
-        piston_free = vector - vector.mean()
-        fitting = max(float(piston_free @ piston_free) / vector.size - float(turbulence_modes @ turbulence_modes), 0.0)
+        vector = turbulence.opd_nm.reshape(-1).take(self.valid_index).astype(np.float64)   # = opd[mask]
+        vector -= vector.sum() / vector.size            # piston removed (np.mean's arithmetic)
+        fitting = max(float(vector @ vector) / vector.size - float(turbulence_modes @ turbulence_modes), 0.0)
         rms = float(np.sqrt(residual_modes @ residual_modes + fitting))
         detector = None if wfs.last_frame is None else transported(wfs.last_frame)
         return WfsFrame(turbulence.frame, slopes, detector, residual32, rms,

@@ -189,6 +189,7 @@ class ModalController:
         self._measurement = np.zeros(self.n_modes)
         self._command = np.zeros(self.n_modes)
         self._scratch = np.zeros(self.n_modes)
+        self._bs32 = np.zeros(self.n_modes, dtype=np.float32)
         self.loop_closed = True
         self.set_gains(gain, forgetting_factor, gain_scale)
 
@@ -321,8 +322,9 @@ class ModalController:
         s = np.asarray(slopes, dtype=np.float32)
         if s.shape != (self.n_slopes,):
             raise ShapeError(f"slopes: expected shape ({self.n_slopes},), got {s.shape}")
-        self._scratch[:] = self._b @ s
-        if not np.all(np.isfinite(self._scratch)):
+        np.dot(self._b, s, out=self._bs32)
+        self._scratch[:] = self._bs32
+        if not np.isfinite(self._scratch).all():
             raise NonFiniteError("slopes: NaN or infinity in the input (or in B s); frame refused")
         self._measurement, self._scratch = self._scratch, self._measurement
         if self.loop_closed:
