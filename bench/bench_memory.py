@@ -1,17 +1,19 @@
 """Benchmark: peak RSS (VmHWM) of a process that builds one loop stage, as a node does.
 
-Usage: python bench/bench_memory.py [--overrides key=value ...]
+Usage: python bench/bench_memory.py [--tree PATH] [--overrides key=value ...]
 Each stage is built in a fresh subprocess: ``SoulSystem.build(config)`` (what every node calls), then
 the stage (``TurbulenceStage``, ``WfsStage``, ``ControllerStage``, ``AsmStage``) and one frame through
 it, then ``VmHWM`` is read from /proc/self/status. ``baseline`` builds nothing: the interpreter with
 numpy, scipy and soul_ao imported. rclpy is not imported (a node adds its own ~40-60 MB on top).
 The calibration cache must be warm (run ``soul-ao calibrate`` first), or the first stage pays for it.
+``--tree PATH`` measures another checkout of soul_ao (e.g. the commit before a change).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import subprocess
 import sys
 
@@ -51,8 +53,11 @@ print(json.dumps({"stage": stage, "hwm_mb": vm("VmHWM"), "rss_mb": vm("VmRSS")})
 """
 
 
-def measure(stage: str, overrides: list[str]) -> dict:
-    out = subprocess.run([sys.executable, "-c", CHILD, stage, *overrides], check=True, capture_output=True, text=True)
+def measure(stage: str, overrides: list[str], tree: str) -> dict:
+    """Run the child in ``tree`` (``python -c`` puts the working directory first on sys.path)."""
+    env = dict(os.environ, PYTHONPATH=tree)
+    out = subprocess.run([sys.executable, "-c", CHILD, stage, *overrides], check=True, capture_output=True,
+                         text=True, cwd=tree, env=env)
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
@@ -60,10 +65,13 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--overrides", nargs="*", default=[])
     parser.add_argument("--stages", default=",".join(STAGES))
+    parser.add_argument("--tree", default=os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
+                        help="the soul_ao checkout to measure (default: this one)")
     args = parser.parse_args()
+    print(f"soul_ao from {args.tree}")
     print(f"{'stage':<11} {'peak RSS MB':>11} {'RSS MB':>8}")
     for stage in args.stages.split(","):
-        r = measure(stage, args.overrides)
+        r = measure(stage, args.overrides, os.path.abspath(args.tree))
         print(f"{stage:<11} {r['hwm_mb']:11.0f} {r['rss_mb']:8.0f}")
 
 
