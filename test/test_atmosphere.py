@@ -189,3 +189,16 @@ def test_bad_live_seeing_refused() -> None:
         with pytest.raises(ConfigError, match="seeing_arcsec"):
             atmosphere.set_seeing(bad)
     np.testing.assert_array_equal(atmosphere.opd_nm(), current)
+
+
+@pytest.mark.parametrize("direction_deg", [0.0, 90.0, 180.0, 270.0])
+def test_axis_aligned_sampling_matches_the_general_path(direction_deg: float) -> None:
+    """Winds along the grid axes are sampled by strided slices; a wind 1e-6 deg off the axis takes
+    the general (gathered) path: the two maps agree to 1e-5 of the OPD's range over 30 frames."""
+    fast = _one_layer(PUPIL, speed_m_s=17.0, direction_deg=direction_deg, frame_time_s=1e-3)
+    general = _one_layer(PUPIL, speed_m_s=17.0, direction_deg=direction_deg + 1e-6, frame_time_s=1e-3)
+    assert fast._screens[0].axis_aligned and not general._screens[0].axis_aligned
+    for _ in range(30):
+        a, b = fast.step(), general.step()
+        assert np.abs(a - b).max() < 1e-5 * np.abs(a).max()
+        assert not a[~PUPIL.mask].any() and not b[~PUPIL.mask].any()

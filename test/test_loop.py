@@ -183,3 +183,23 @@ def test_asm_limits_clip_or_open_the_loop(cache):
     assert not results[-1].mirror.positions_nm.any()
     summary = loop.run(1)
     assert summary.loop_opened_at_frame == k and "loop OPENED" in summary.format()
+
+
+def test_each_stage_builds_only_what_it_uses(bright):
+    """A node builds one stage: the ASM no KL basis, the turbulence source and the controller no WFS."""
+    from soul_ao.stages import AsmStage, ControllerStage, TurbulenceStage
+
+    config, cache = bright.config, bright.cache
+    system = SoulSystem.build(config, cache)           # the calibration is in the cache: nothing built
+    assert not {"asm", "basis", "wfs", "interaction", "mirror"} & set(vars(system))
+    asm = SoulSystem.build(config, cache)
+    stage = AsmStage(asm)
+    stage.opd_map_nm(stage.command(0, np.zeros(asm.asm.n_actuators, dtype=np.float32)).positions_nm)
+    assert "basis" not in vars(asm) and "wfs" not in vars(asm)
+    turbulence = SoulSystem.build(config, cache)
+    TurbulenceStage(turbulence).step()
+    assert "wfs" not in vars(turbulence) and "mirror" not in vars(turbulence)
+    controller = SoulSystem.build(config, cache)
+    ControllerStage(controller).step(0, np.zeros(bright.wfs.n_slopes, dtype=np.float32))
+    assert "wfs" not in vars(controller) and "mirror" not in vars(controller)
+    assert np.array_equal(controller.interaction, bright.wfs.interaction)
