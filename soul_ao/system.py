@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import functools
 import logging
+from typing import Callable
 
 import numpy as np
 
@@ -99,15 +100,10 @@ def count_slopes(config: SoulConfig, pupil: Pupil) -> int:
     return PyramidWFS.count_slopes(pupil, config.wfs.n_subapertures)
 
 
-def load_basis(config: SoulConfig, asm: AdaptiveSecondary, cache: CalibrationCache) -> ModalBasis:
-    """KL basis for the configuration, built on an 80-pixel grid and evaluated on the loop's grid.
-
-    On the loop's grid the modes are kept as mirror shapes (``modes_to_commands`` and the sparse
-    influence functions): nothing of size pixels x modes is stored unless asked for.
-    """
+def kl_basis_arrays(config: SoulConfig, cache: CalibrationCache) -> dict[str, np.ndarray]:
+    """The cached KL basis (built on an 80-pixel grid, saved, if the cache lacks a valid entry)."""
     modal_pupil = Pupil(config.telescope.diameter_m, config.telescope.obscuration,
                         min(MODAL_PUPIL_PIXELS, config.pupil_pixels))
-    r0 = r0_from_seeing(config.atmosphere.seeing_arcsec)
 
     def build() -> dict[str, np.ndarray]:
         log.info("building the KL basis (%d modes)", config.modes.n_modes)
@@ -116,8 +112,21 @@ def load_basis(config: SoulConfig, asm: AdaptiveSecondary, cache: CalibrationCac
         return {"modes_to_commands": basis.modes_to_commands, "variance_nm2_r0_1m": basis.variance_nm2}
 
     n = config.modes.n_modes
-    arrays = cache.get_or_build("kl_basis", basis_description(config), build,
-                                {"modes_to_commands": (asm.n_actuators, n), "variance_nm2_r0_1m": (n,)})
+    return cache.get_or_build("kl_basis", basis_description(config), build,
+                              {"modes_to_commands": (config.asm.n_actuators, n), "variance_nm2_r0_1m": (n,)})
+
+
+def load_basis(config: SoulConfig, asm: AdaptiveSecondary, cache: CalibrationCache,
+               arrays: dict[str, np.ndarray] | None = None) -> ModalBasis:
+    """KL basis for the configuration, built on an 80-pixel grid and evaluated on the loop's grid.
+
+    On the loop's grid the modes are kept as mirror shapes (``modes_to_commands`` and the sparse
+    influence functions): nothing of size pixels x modes is stored unless asked for. ``arrays``: the
+    cache entry if already loaded (:func:`kl_basis_arrays`).
+    """
+    r0 = r0_from_seeing(config.atmosphere.seeing_arcsec)
+    if arrays is None:
+        arrays = kl_basis_arrays(config, cache)
     m2c = arrays["modes_to_commands"]
     opd_per_position = 2.0 * asm.influence_sparse
     variance = arrays["variance_nm2_r0_1m"] * r0 ** (-5 / 3)
@@ -134,6 +143,33 @@ def load_basis(config: SoulConfig, asm: AdaptiveSecondary, cache: CalibrationCac
     return basis
 
 
+def _check_wfs(config: SoulConfig) -> None:
+    if config.wfs.model == "shack_hartmann" and config.wfs.pixels_per_subaperture < 4:
+        raise ConfigError("wfs.pixels_per_subaperture: the geometric Shack-Hartmann needs >= 4 "
+                          "phase samples per sub-aperture to show aliasing")
+
+
+def noiseless_sensor(config: SoulConfig, pupil: Pupil) -> Callable[[np.ndarray], np.ndarray]:
+    """The configured WFS's optics without noise, OPD map -> slopes (what the push-pull calibration uses)."""
+    _check_wfs(config)
+    if config.wfs.model == "shack_hartmann":
+        return ShackHartmannWFS(pupil, n_subapertures=config.wfs.n_subapertures).measure
+    pyramid = make_pyramid(config, pupil)
+    photons = wfs_photons_per_frame(config, pupil)
+    return lambda opd: pyramid.measure(opd, photons)
+
+
+def load_interaction(config: SoulConfig, pupil: Pupil, basis: Callable[[], ModalBasis],
+                     cache: CalibrationCache) -> np.ndarray:
+    """The cached interaction matrix (measured by push-pull on ``basis()``, saved, if the cache lacks it)."""
+    def build() -> dict[str, np.ndarray]:
+        return {"interaction": interaction_matrix(noiseless_sensor(config, pupil), basis(), pupil,
+                                                  config.calibration.amplitude_nm)}
+
+    shape = (count_slopes(config, pupil), config.modes.n_modes)
+    return cache.get_or_build("interaction", interaction_description(config), build, {"interaction": shape})["interaction"]
+
+
 class WavefrontSensing:
     """The configured WFS (+ detector): residual of turbulence and mirror in, slopes out.
 
@@ -142,27 +178,19 @@ class WavefrontSensing:
     """
 
     def __init__(self, config: SoulConfig, pupil: Pupil, asm: AdaptiveSecondary, basis: ModalBasis,
-                 cache: CalibrationCache) -> None:
+                 interaction: np.ndarray) -> None:
+        """``interaction``: D of this WFS on ``basis`` (:func:`load_interaction`)."""
+        _check_wfs(config)
         self.config, self.pupil, self.asm, self.basis = config, pupil, asm, basis
         self.model = config.wfs.model
         self.detector = make_detector(config)
         self.photons = wfs_photons_per_frame(config, pupil)
         self.last_frame: np.ndarray | None = None
         if self.model == "shack_hartmann":
-            if config.wfs.pixels_per_subaperture < 4:
-                raise ConfigError("wfs.pixels_per_subaperture: the geometric Shack-Hartmann needs >= 4 "
-                                  "phase samples per sub-aperture to show aliasing")
             self.shack_hartmann = ShackHartmannWFS(pupil, n_subapertures=config.wfs.n_subapertures)
-            sense = self.shack_hartmann.measure
         else:
             self.pyramid = make_pyramid(config, pupil)
-            sense = lambda opd: self.pyramid.measure(opd, self.photons)  # noqa: E731 - noiseless
-        n_slopes = len(sense(np.zeros(pupil.mask.shape)))
-        arrays = cache.get_or_build(
-            "interaction", interaction_description(config),
-            lambda: {"interaction": interaction_matrix(sense, basis, pupil, config.calibration.amplitude_nm)},
-            {"interaction": (n_slopes, basis.n_modes)})
-        self.interaction = arrays["interaction"]
+        self.interaction = interaction
         # Mirror positions -> modal coefficients of the OPD they make (exact projection), float32.
         self.positions_to_modes = basis.positions_to_modes
         if self.model == "fast":
@@ -251,9 +279,9 @@ class SoulSystem:
 
     A process that runs one stage (a node) builds only what that stage uses: the turbulence source
     the KL projection, the WFS its model and the interaction matrix, the controller the
-    reconstructor and M, the ASM the stiffness. :meth:`build` makes sure the calibration cache
-    holds the KL basis and the interaction matrix (building them if not), so that every process
-    of a run finds them there.
+    reconstructor and M, the ASM the stiffness. :meth:`build` loads (so validates) the cached KL
+    basis and interaction matrix, or builds and saves them, so that every process of a run finds
+    them there; it keeps neither.
 
     Attributes (built on first access): ``asm``, ``basis``, ``wfs``, ``interaction``, ``mirror``.
     """
@@ -271,13 +299,17 @@ class SoulSystem:
         return system
 
     def ensure_calibrated(self) -> None:
-        """Build the KL basis and the interaction matrix unless the cache has entries for them."""
-        cache = self.cache
-        for name, description in (("kl_basis", basis_description(self.config)),
-                                  ("interaction", interaction_description(self.config))):
-            if not cache.path(name, cache.key(description)).exists():
-                self.wfs                    # builds (and caches) the basis and the interaction matrix
-                return
+        """Load (and so validate) the cached KL basis and interaction matrix, or build and save them.
+
+        Nothing of it is kept unless a build needed it: each part is built again, from the cache,
+        when first used.
+        """
+        self._kl_arrays = kl_basis_arrays(self.config, self.cache)
+        try:
+            if "interaction" not in self.__dict__:
+                load_interaction(self.config, self.pupil, lambda: self.basis, self.cache)
+        finally:
+            del self._kl_arrays
 
     def __repr__(self) -> str:
         built = [name for name in ("asm", "basis", "wfs", "interaction", "mirror") if name in self.__dict__]
@@ -289,22 +321,16 @@ class SoulSystem:
 
     @functools.cached_property
     def basis(self) -> ModalBasis:
-        return load_basis(self.config, self.asm, self.cache)
+        return load_basis(self.config, self.asm, self.cache, self.__dict__.get("_kl_arrays"))
 
     @functools.cached_property
     def wfs(self) -> WavefrontSensing:
-        return WavefrontSensing(self.config, self.pupil, self.asm, self.basis, self.cache)
+        return WavefrontSensing(self.config, self.pupil, self.asm, self.basis, self.interaction)
 
     @functools.cached_property
     def interaction(self) -> np.ndarray:
-        """The interaction matrix D, from the cache without building the WFS when it is there."""
-        if "wfs" not in self.__dict__:
-            shape = (count_slopes(self.config, self.pupil), self.config.modes.n_modes)
-            arrays = self.cache.load("interaction", self.cache.key(interaction_description(self.config)),
-                                     {"interaction": shape})
-            if arrays is not None:
-                return arrays["interaction"]
-        return self.wfs.interaction
+        """The interaction matrix D (the controller needs it without the WFS)."""
+        return load_interaction(self.config, self.pupil, lambda: self.basis, self.cache)
 
     @functools.cached_property
     def mirror(self) -> MirrorStage:

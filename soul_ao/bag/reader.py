@@ -13,8 +13,9 @@ from pathlib import Path
 from typing import Iterator
 
 import numpy as np
+import yaml
 
-from soul_ao.bag.cdr import decode_frame
+from soul_ao.bag.cdr import decode_frames
 from soul_ao.errors import BagError
 
 
@@ -71,20 +72,56 @@ class FrameSeries:
         return bool(self.missing_frames.size or self.duplicate_frames.size)
 
 
+def _damage(path: Path) -> str | None:
+    """What is wrong with the MCAP files of bag ``path`` (ending in the repair hint when repair can help), or None."""
+    from soul_ao.bag.repair import check_bag, repair_hint
+
+    try:
+        report = check_bag(path)
+    except BagError as err:  # not MCAP at all: repair cannot help
+        return str(err)
+    if not report.damaged:
+        return None
+    return f"it is damaged: {report.damage_summary()}; {repair_hint(path)}"
+
+
+def _check_metadata_yaml(path: Path) -> None:
+    """Raise a BagError naming the problem when ``path/metadata.yaml`` is missing or not rosbag2 metadata."""
+    from soul_ao.bag.repair import repair_hint
+
+    meta = path / "metadata.yaml"
+    if not meta.exists():
+        if not any(path.glob("*.mcap")):
+            raise BagError(f"{path} is not a bag: it holds neither metadata.yaml nor a .mcap file")
+        raise BagError(f"bag {path} has no metadata.yaml (was the recorder killed?); {repair_hint(path)} "
+                       f"from its MCAP files")
+    try:
+        info = yaml.safe_load(meta.read_bytes().decode("utf-8"))
+        problem = None if isinstance(info, dict) and isinstance(info.get("rosbag2_bagfile_information"), dict) \
+            else "no rosbag2_bagfile_information mapping"
+    except UnicodeDecodeError as err:
+        problem = f"not UTF-8 text (byte 0x{err.object[err.start]:02x} at offset {err.start})"
+    except yaml.YAMLError as err:
+        problem = f"not valid YAML ({str(err).splitlines()[0]})"
+    except OSError as err:
+        problem = f"unreadable ({err.strerror or err})"
+    if problem:
+        raise BagError(f"bag {path}: {meta} is not rosbag2 metadata: {problem}; {repair_hint(path)} "
+                       f"from its MCAP files")
+
+
 def _rosbags_reader(path: Path):
     from rosbags.rosbag2 import Reader
 
     if not path.exists():
         raise BagError(f"bag {path} does not exist")
-    if path.is_dir() and not (path / "metadata.yaml").exists():
-        raise BagError(
-            f"bag {path} has no metadata.yaml (recorder killed?); run soul_ao.bag.repair.repair_bag({str(path)!r})"
-        )
+    if path.is_dir():
+        _check_metadata_yaml(path)
     try:
         reader = Reader(path)
         reader.open()
     except Exception as err:  # rosbags raises ReaderError, but corrupt MCAP files raise others
-        raise BagError(f"cannot open bag {path}: {err}") from err
+        raise BagError(f"cannot open bag {path}: {_damage(path) or err}") from err
     return reader
 
 
@@ -135,13 +172,16 @@ def iter_raw(path: str | os.PathLike[str], topics: list[str] | None = None) -> I
         except BagError:
             raise
         except Exception as err:
-            raise BagError(f"cannot read messages of bag {path}: {err}") from err
+            raise BagError(f"cannot read messages of bag {path}: {_damage(path) or err}") from err
     finally:
         reader.close()
 
 
 def read_arrays(path: str | os.PathLike[str], topic: str) -> FrameSeries:
     """Read a Float32MultiArray topic with soul_ao's frame convention into a :class:`FrameSeries`.
+
+    Per-frame messages and telemetry batches (several consecutive frames in one message) read alike:
+    a batch is expanded into its frames, each with the batch's log time.
 
     Raises:
         BagError: the bag or topic is missing, a message breaks the convention, or shapes differ.
@@ -153,18 +193,20 @@ def read_arrays(path: str | os.PathLike[str], topic: str) -> FrameSeries:
     shape: tuple[int, ...] | None = None
     for _, log_time, raw in iter_raw(path, [topic]):
         try:
-            msg = decode_frame(raw)
+            msg = decode_frames(raw)
         except BagError as err:
             raise BagError(f"bag {path}, topic {topic}: {err}") from err
+        frame_shape = msg.array.shape[1:]
         if shape is None:
-            shape, labels = msg.array.shape, msg.labels
-        elif msg.array.shape != shape:
+            shape, labels = frame_shape, msg.labels
+        elif frame_shape != shape:
             raise BagError(
-                f"bag {path}, topic {topic}: frame {msg.frame} has shape {msg.array.shape}, earlier frames {shape}"
+                f"bag {path}, topic {topic}: frame {msg.frame} has shape {frame_shape}, earlier frames {shape}"
             )
-        frames.append(msg.frame)
-        times.append(log_time)
-        arrays.append(msg.array)
+        n_frames = msg.array.shape[0]
+        frames.extend(range(msg.frame, msg.frame + n_frames))
+        times.extend([log_time] * n_frames)
+        arrays.extend(msg.array)
     if not frames:
         return FrameSeries(topic, np.zeros(0, np.int64), np.zeros((0,), np.float32), np.zeros(0, np.int64), ())
     frame_arr = np.asarray(frames, dtype=np.int64)

@@ -199,14 +199,18 @@ class LoopGraph:
     def running(self) -> list[str]:
         return [n.name for n in self.nodes if n.process is not None and n.returncode() is None]
 
-    def wait(self, timeout_s: float) -> bool:
-        """Wait until every node has exited (max_frames runs); True if they all did in time."""
+    def wait(self, timeout_s: float, nodes: Sequence[str] | None = None) -> bool:
+        """Wait until every node (or every one of ``nodes``, e.g. ``LOOP_NODES``: the recorder runs until
+        stopped) has exited (max_frames runs); True if they all did in time."""
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
-            if not self.running():
+            if not self._running(nodes):
                 return True
             time.sleep(0.05)
-        return not self.running()
+        return not self._running(nodes)
+
+    def _running(self, nodes: Sequence[str] | None) -> list[str]:
+        return [n for n in self.running() if nodes is None or n in nodes]
 
     def log(self, name: str) -> str:
         node = self.node(name)
@@ -259,7 +263,7 @@ class LoopMonitor:
 
     Runs its own rclpy context and executor in a background thread (the single-threaded executor,
     which, unlike Kilted's EventsExecutor, delivers each message's rmw info: publish and receive
-    timestamps). Used by ``soul-ao up`` (loop state), the tests (recorded topics) and the benchmark
+    timestamps). A telemetry batch is split into its frames, each with the batch's timestamps. Used by ``soul-ao up`` (loop state), the tests (recorded topics) and the benchmark
     (per-hop latency from the publish timestamps of one frame on successive topics).
 
     Args:
@@ -279,7 +283,7 @@ class LoopMonitor:
         from std_msgs.msg import Float32MultiArray, String
 
         from soul_ao.nodes.base import DIAGNOSTICS_TOPIC, EVENTS_QOS, EVENTS_TOPIC, LOOP_QOS
-        from soul_ao.nodes.messages import parse_array_message
+        from soul_ao.frame_messages import parse_frames
 
         self.namespace = namespace.rstrip("/")
         self.values: dict[str, dict[int, Any]] = {t: {} for t in topics}
@@ -298,15 +302,17 @@ class LoopMonitor:
         def array_callback(topic: str) -> Any:
             def callback(msg: Any, info: Any) -> None:
                 try:
-                    frame, values = parse_array_message(msg, topic=topic)
+                    first, batch = parse_frames(msg, topic=topic)
                 except SoulAOError:
                     return
+                stamp = (int(info["source_timestamp"]), int(info["received_timestamp"]))
                 with self._lock:
-                    self.stamps[topic][frame] = (int(info["source_timestamp"]), int(info["received_timestamp"]))
-                    kept = values.copy()
-                    if keep_values:
-                        self.values[topic][frame] = kept
-                    self.last[topic] = (frame, kept)
+                    for frame, values in enumerate(batch, start=first):     # a telemetry batch: each frame
+                        self.stamps[topic][frame] = stamp
+                        kept = values.copy()
+                        if keep_values:
+                            self.values[topic][frame] = kept
+                        self.last[topic] = (frame, kept)
             return callback
 
         # A deep reader queue: an observer that falls behind (a busy machine) must not lose frames.
