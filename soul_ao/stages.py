@@ -17,6 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from soul_ao.errors import ShapeError
 from soul_ao.physics.asm import LimitReport
 from soul_ao.physics.controller import ModalController
 from soul_ao.physics.safety import DivergenceGuard
@@ -58,10 +59,9 @@ class TurbulenceStage:
 
     def step(self) -> TurbulenceFrame:
         frame = self.atmosphere.frame
-        opd = self.atmosphere.step()
-        opd[~self.system.pupil.mask] = 0.0
-        modes = self.system.basis.project(opd[self.system.pupil.mask])
-        return TurbulenceFrame(frame, transported(opd), transported(modes))
+        self.atmosphere.advance()
+        opd = self.atmosphere.opd_nm(np.float32)            # 0 outside the pupil
+        return TurbulenceFrame(frame, opd, self.system.basis.project_map(opd))
 
 
 @dataclass(frozen=True)
@@ -82,22 +82,29 @@ class WfsStage:
     def __init__(self, system: SoulSystem) -> None:
         self.system = system
         self.rng = noise_rng(system.config.seed)
+        self.valid_index = np.flatnonzero(system.pupil.mask)
         self.science_wavelength_nm = SCIENCE_BANDS_NM[system.config.science.band]
 
     def measure(self, turbulence: TurbulenceFrame, positions_nm: np.ndarray) -> WfsFrame:
         """Measure one frame; ``positions_nm`` is the mirror of the same frame (float32 from the ASM)."""
         wfs, mask = self.system.wfs, self.system.pupil.mask
-        opd = turbulence.opd_nm.astype(np.float64)
+        if turbulence.opd_nm.shape != mask.shape:
+            raise ShapeError(f"turbulence OPD map: expected shape {mask.shape}, got {turbulence.opd_nm.shape}")
+        positions = np.asarray(positions_nm, dtype=np.float32)
         turbulence_modes = turbulence.modes_nm.astype(np.float64)
-        positions = np.asarray(positions_nm, dtype=np.float64)
         residual_modes = wfs.residual_modes(turbulence_modes, positions)
-        slopes = wfs.measure(opd, positions, self.rng, residual_modes_nm=residual_modes)
-        vector = opd[mask]
-        piston_free = vector - vector.mean()
-        fitting = max(float(piston_free @ piston_free) / vector.size - float(turbulence_modes @ turbulence_modes), 0.0)
+        residual32 = transported(residual_modes)
+        if wfs.model == "fast":         # the linear model works on the residual's modal coefficients
+            slopes = wfs.linear.measure_modes32(residual32, self.rng)
+        else:
+            slopes = transported(wfs.measure(turbulence.opd_nm.astype(np.float64), positions.astype(np.float64),
+                                             self.rng))
+        vector = turbulence.opd_nm.reshape(-1).take(self.valid_index).astype(np.float64)   # = opd[mask]
+        vector -= vector.sum() / vector.size            # piston removed (np.mean's arithmetic)
+        fitting = max(float(vector @ vector) / vector.size - float(turbulence_modes @ turbulence_modes), 0.0)
         rms = float(np.sqrt(residual_modes @ residual_modes + fitting))
         detector = None if wfs.last_frame is None else transported(wfs.last_frame)
-        return WfsFrame(turbulence.frame, transported(slopes), detector, transported(residual_modes), rms,
+        return WfsFrame(turbulence.frame, slopes, detector, residual32, rms,
                         marechal_strehl(rms, self.science_wavelength_nm))
 
 
@@ -117,20 +124,21 @@ class ControllerStage:
 
     def __init__(self, system: SoulSystem, controller: ModalController | None = None) -> None:
         self.system = system
-        self.controller = controller or make_controller(system.config, system.basis, system.wfs.interaction)
+        self.controller = controller or make_controller(system.config, system.basis, system.interaction)
         safety = system.config.safety
         self.guard = DivergenceGuard(safety.residual_limit_nm, safety.command_limit_nm, safety.trip_frames)
 
     def step(self, frame: int, slopes: np.ndarray) -> ControllerFrame:
         rtc = self.controller
-        commands = rtc.step(np.asarray(slopes, dtype=np.float64))
-        trip = self.guard.check(rtc.modal_measurement, commands) if rtc.loop_closed else None
+        commands = rtc.step32(slopes)                  # float32, as the MVM makes them
+        # (the guard sees the commands in float64, an exact conversion: the same sums as before)
+        trip = self.guard.check(rtc.modal_measurement, commands.astype(np.float64)) if rtc.loop_closed else None
         if trip is not None:
             log.warning("frame %d: %s", frame, trip)
             rtc.open_loop()
             commands = np.zeros_like(commands)         # m = 0: the mirror is flattened from k + d
         return ControllerFrame(frame, transported(rtc.modal_measurement), transported(rtc.modal_command),
-                               transported(commands), trip)
+                               commands, trip)
 
 
 @dataclass(frozen=True)
@@ -161,7 +169,16 @@ class AsmStage:
 
     def opd_map_nm(self, positions_nm: np.ndarray) -> np.ndarray:
         """The mirror's OPD as the WFS sees it (float32 map)."""
-        return transported(self.system.asm.opd_map_nm(np.asarray(positions_nm, dtype=np.float64)))
+        surface = self.system.asm.surface32_nm(positions_nm)
+        opd = np.zeros(self.system.pupil.mask.shape, dtype=np.float32)
+        opd[self.system.pupil.mask] = surface * np.float32(2.0)
+        return opd
+
+    def residual_nm(self, turbulence_opd_nm: np.ndarray, positions_nm: np.ndarray) -> np.ndarray:
+        """Turbulence OPD minus the mirror's, on the valid pupil pixels, float64 (float32 inputs)."""
+        mask = self.system.pupil.mask
+        surface = self.system.asm.surface32_nm(positions_nm)
+        return turbulence_opd_nm[mask].astype(np.float64) - 2.0 * surface.astype(np.float64)
 
     @property
     def loop_opened_at_frame(self) -> int | None:

@@ -189,6 +189,7 @@ class ModalController:
         self._measurement = np.zeros(self.n_modes)
         self._command = np.zeros(self.n_modes)
         self._scratch = np.zeros(self.n_modes)
+        self._bs32 = np.zeros(self.n_modes, dtype=np.float32)
         self.loop_closed = True
         self.set_gains(gain, forgetting_factor, gain_scale)
 
@@ -314,11 +315,16 @@ class ModalController:
             ShapeError: ``slopes`` is not a vector of ``n_slopes`` values.
             NonFiniteError: ``slopes`` holds NaN or infinity (the state is left unchanged).
         """
+        return self.step32(slopes).astype(np.float64)
+
+    def step32(self, slopes: np.ndarray) -> np.ndarray:
+        """:meth:`step` with the commands in float32, as the MVM makes them (a new array)."""
         s = np.asarray(slopes, dtype=np.float32)
         if s.shape != (self.n_slopes,):
             raise ShapeError(f"slopes: expected shape ({self.n_slopes},), got {s.shape}")
-        self._scratch[:] = self._b @ s
-        if not np.all(np.isfinite(self._scratch)):
+        np.dot(self._b, s, out=self._bs32)
+        self._scratch[:] = self._bs32
+        if not np.isfinite(self._scratch).all():
             raise NonFiniteError("slopes: NaN or infinity in the input (or in B s); frame refused")
         self._measurement, self._scratch = self._scratch, self._measurement
         if self.loop_closed:
@@ -326,7 +332,7 @@ class ModalController:
             self._command += self._effective_gain * self._measurement
             # Uncontrolled modes stay at 0 (their g is 0; f m decays, but keep them exactly 0).
             self._command[self._n_controlled :] = 0.0
-        return (self._m2c @ self._command.astype(np.float32)).astype(np.float64)
+        return self._m2c @ self._command.astype(np.float32)
 
     def reset(self) -> None:
         """Zero the modal command ``m`` (and the last measurement)."""
