@@ -25,16 +25,16 @@ Every node is a thin adapter over one stage of :mod:`soul_ao.stages`. This modul
 - live parameters validated as a whole in ``add_on_set_parameters_callback`` (the client sees the
   reason of a refusal) and applied at the next frame boundary (:meth:`LoopNode.apply_pending`), the
   frame at which they took effect being logged and published on ``loop_events``;
-- ``loop_events`` and ``loop_diagnostics``: ``std_msgs/String`` holding one JSON object each
+- ``loop_events`` (:data:`EVENTS_QOS`) and ``loop_diagnostics`` (:data:`DIAGNOSTICS_QOS`): ``std_msgs/String`` holding one JSON object each
   (see :func:`event_message`); diagnostics once a second: frames, rate, missed/late frames, refused
   messages, processing time per frame (median, p99 in ms);
-- :func:`run_node`: the ``main()`` of every node (EventsExecutor, clean shutdown on SIGINT/SIGTERM).
+- :func:`run_node`: the ``main()`` of every node (EventsExecutor, clean shutdown on SIGINT/SIGTERM,
+  ``--help``, one BLAS thread); a node started without ``-r __ns:=`` sits in :data:`DEFAULT_NAMESPACE`.
 """
 
 from __future__ import annotations
 
 import json
-import os
 import signal
 import sys
 import time
@@ -68,8 +68,16 @@ LOOP_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=LOOP_HISTORY_DEPTH,
 #: QoS of loop_events (keep more: events are rare and a late monitor wants them all).
 EVENTS_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100, reliability=ReliabilityPolicy.RELIABLE,
                         durability=DurabilityPolicy.TRANSIENT_LOCAL)
+#: QoS of loop_diagnostics: reliable, keep-last 10, transient-local. A transient-local writer matches
+#: readers of either durability (a reader asking transient-local of a volatile writer gets
+#: "incompatible QoS" and nothing), so a subscriber built with the loop topics' QoS works, and a
+#: late one gets each node's last reports at once.
+DIAGNOSTICS_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE,
+                             durability=DurabilityPolicy.TRANSIENT_LOCAL)
 EVENTS_TOPIC = "loop_events"
 DIAGNOSTICS_TOPIC = "loop_diagnostics"
+#: Namespace of a loop node started without ``-r __ns:=`` (a remap still wins).
+DEFAULT_NAMESPACE = "/soul"
 DIAGNOSTICS_PERIOD_S = 1.0
 #: Seconds a node keeps its writers after max_frames, for readers that matched late.
 FINISH_LINGER_S = 1.0
@@ -117,7 +125,7 @@ class LoopNode(Node):
     LIVE_PARAMETERS: tuple[str, ...] = ()
 
     def __init__(self, *, system: Any | None = None, node_name: str | None = None) -> None:
-        super().__init__(node_name or self.NODE_NAME)
+        super().__init__(node_name or self.NODE_NAME, namespace=DEFAULT_NAMESPACE)
         ro = ParameterDescriptor(read_only=True)
         self.declare_parameter("config_file", "", ro)
         self.declare_parameter("overrides", Parameter.Type.STRING_ARRAY, ro)
@@ -140,7 +148,7 @@ class LoopNode(Node):
         self.system = system
         self.delay = self.config.loop.delay_frames
         self.events_pub = self.create_publisher(String, EVENTS_TOPIC, EVENTS_QOS)
-        self.diag_pub = self.create_publisher(String, DIAGNOSTICS_TOPIC, 10)
+        self.diag_pub = self.create_publisher(String, DIAGNOSTICS_TOPIC, DIAGNOSTICS_QOS)
         self._publishers_by_topic: dict[str, Any] = {}
         self._telemetry: list[TelemetryBatch] = []
         self.batch_frames = self.config.telemetry.batch_frames
@@ -424,12 +432,26 @@ class FrameBuffer:
 
 
 def run_node(node_class: type[LoopNode], args: Sequence[str] | None = None) -> int:
-    """``main()`` of a loop node: init, build, spin (EventsExecutor) until max_frames or a signal."""
-    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+    """``main()`` of a loop node: init, build, spin (EventsExecutor) until max_frames or a signal.
+
+    ``-h``/``--help`` before ``--ros-args`` prints the node's parameters, topics and defaults
+    (:mod:`soul_ao.nodes.node_help`) and returns 0 without starting ROS. BLAS is limited to one
+    thread (:func:`soul_ao.threads.limit_blas_threads`, at run time: numpy is already imported here,
+    so ``OPENBLAS_NUM_THREADS`` would come too late) before anything is computed, so that a node
+    gives the same bits however it was started.
+    """
+    argv = list(sys.argv if args is None else args)
+    user_args = argv[1:argv.index("--ros-args")] if "--ros-args" in argv else argv[1:]
+    if "-h" in user_args or "--help" in user_args:
+        from soul_ao.nodes.node_help import node_help
+        print(node_help(node_class))
+        return 0
+    from soul_ao.threads import limit_blas_threads
+    limit_blas_threads()
     from rclpy.executors import ExternalShutdownException
     from rclpy.experimental import EventsExecutor
 
-    rclpy.init(args=list(sys.argv if args is None else args))
+    rclpy.init(args=argv)
     node: LoopNode | None = None
     executor = None
     code = 0

@@ -242,12 +242,25 @@ def run_player(options: PlayOptions, ros_args: Sequence[str] | None = None) -> i
         rclpy.try_shutdown()
 
 
+class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter):
+    """``--help`` with every option's default and the epilog as written."""
+
+
+#: What ``player --help`` says after the options: topics, QoS, ROS arguments.
+HELP_EPILOG = """\
+Topics: every topic of the bag (system topics only with --system-topics), under its recorded name and
+type, as the raw CDR bytes of the bag; publishers use the recorded QoS (reliability, durability) with
+depth >= 1000. ROS arguments go after --ros-args (e.g. --ros-args -r __node:=player2); the player's
+node is /player unless remapped. It takes no ROS parameters. Also: soul-ao play BAG."""
+
+
 def main(args: Sequence[str] | None = None) -> int:
     """Entry point of ``ros2 run soul_ao player``."""
     from rclpy.utilities import remove_ros_args
 
     argv = list(sys.argv if args is None else args)
-    parser = argparse.ArgumentParser(prog="player", description="republish a bag's topics with recorded timing")
+    parser = argparse.ArgumentParser(prog="player", description="republish a bag's topics with recorded timing",
+                                     epilog=HELP_EPILOG, formatter_class=_HelpFormatter)
     add_play_arguments(parser)
     parsed = parser.parse_args(remove_ros_args(argv)[1:])
     try:

@@ -1,0 +1,221 @@
+"""The graph's interface as a contract (docs/interface.md): what a user who brings their own node relies on.
+
+- every node executable answers ``--help`` with its parameters, topics and defaults, without ROS;
+- a node started plainly sits in ``/soul`` (a remap still wins), publishes what its help says, and
+  its ``loop_diagnostics`` reach a subscriber built with the loop topics' QoS;
+- one seed gives the same bits however a node is started (BLAS threads).
+
+Small configuration (20x20 sub-apertures, 150 modes, 120 controlled, fast WFS); every ROS test has
+its own ROS_DOMAIN_ID and namespace; every process is killed by its process group.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from soul_ao.config import load_config
+from soul_ao.system import SoulSystem
+
+REPO = Path(__file__).resolve().parents[1]
+SMALL = ("wfs.n_subapertures=20", "wfs.pupil_separation_subap=24", "wfs.detector_pixels=60",
+         "modes.n_modes=150", "controller.n_controlled=120", "wfs.model=fast")
+INTEGRATOR = (*SMALL, "controller.profile=integrator")
+NODES = ("turbulence_source", "wfs_camera", "controller", "asm")
+BLAS_VARS = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS", "SOUL_AO_BLAS_THREADS")
+_offsets = iter(range(5, 1000, 13))
+
+
+def domain() -> int:
+    from soul_ao.nodes.ros_env import unique_domain_id
+    return unique_domain_id(next(_offsets))
+
+
+@pytest.fixture(scope="module")
+def cache_env(tmp_path_factory):
+    directory = tmp_path_factory.mktemp("interface-calibration")
+    old = os.environ.get("SOUL_AO_CACHE")
+    os.environ["SOUL_AO_CACHE"] = str(directory)
+    SoulSystem.build(load_config(None, INTEGRATOR))
+    yield {"SOUL_AO_CACHE": str(directory)}
+    if old is None:
+        os.environ.pop("SOUL_AO_CACHE", None)
+    else:
+        os.environ["SOUL_AO_CACHE"] = old
+
+
+def overrides_parameter(overrides) -> str:
+    return "overrides:=[" + ",".join(f"'{o}'" for o in overrides) + "]"
+
+
+def node_env(cache_env, domain_id: int, *, blas: bool = False) -> dict[str, str]:
+    """What a user's shell gives a hand-started node: no BLAS variable unless ``blas``."""
+    from soul_ao.nodes.ros_env import ros_environment
+    env = {k: v for k, v in ros_environment(domain_id).items() if k not in BLAS_VARS}
+    if blas:
+        env["OPENBLAS_NUM_THREADS"] = "1"
+    return {**env, **cache_env}
+
+
+def stop(proc: subprocess.Popen) -> str:
+    try:
+        os.killpg(proc.pid, signal.SIGINT)
+    except ProcessLookupError:
+        pass
+    try:
+        out, _ = proc.communicate(timeout=15)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        out, _ = proc.communicate(timeout=10)
+    return out or ""
+
+
+# --- --help ----------------------------------------------------------------------------------------
+@pytest.mark.parametrize("name", NODES)
+def test_node_help_lists_parameters_topics_and_defaults_without_ros(name):
+    import importlib
+
+    from soul_ao.nodes.node_help import COMMON_PARAMETERS, node_spec
+
+    module = importlib.import_module(f"soul_ao.nodes.{name}")
+    node_class = next(v for v in vars(module).values() if isinstance(v, type) and getattr(v, "NODE_NAME", "") == name)
+    # ROS_DOMAIN_ID out of range: a node that started ROS would fail; --help must not try
+    env = {**os.environ, "ROS_DOMAIN_ID": "9999"}
+    t0 = time.monotonic()
+    done = subprocess.run([sys.executable, "-m", f"soul_ao.nodes.{name}", "--help"], env=env, capture_output=True,
+                          text=True, timeout=60, cwd=REPO)
+    assert done.returncode == 0, done.stderr
+    assert time.monotonic() - t0 < 30
+    out = done.stdout
+    for parameter in (*(p[0] for p in COMMON_PARAMETERS), *node_class.LIVE_PARAMETERS):
+        assert f"  {parameter} " in out, parameter
+    spec = node_spec(name)
+    for topic, _, _ in (*spec["inputs"], *spec["outputs"]):
+        assert f"  {topic} " in out, topic
+    assert "default lockstep" in out and "/soul" in out
+    config = load_config()
+    expected_default = {"turbulence_source": f"default {config.atmosphere.seeing_arcsec:g}",
+                        "wfs_camera": f"default {config.guide_star.magnitude_r:g}",
+                        "controller": f"default {config.controller.profile}",
+                        "asm": f"default {config.asm.stroke_limit_nm:g}"}[name]
+    assert expected_default in out
+
+
+def test_player_help_prints_options_with_defaults():
+    done = subprocess.run([sys.executable, "-m", "soul_ao.nodes.player", "--help"], capture_output=True, text=True,
+                          timeout=60, cwd=REPO, env={**os.environ, "ROS_DOMAIN_ID": "9999"})
+    assert done.returncode == 0, done.stderr
+    assert "--rate" in done.stdout and "(default: 1.0)" in done.stdout and "Topics:" in done.stdout
+
+
+# --- namespace, topics, diagnostics QoS ------------------------------------------------------------
+def test_plain_node_sits_in_soul_remap_wins_and_diagnostics_match_the_loop_qos(cache_env):
+    rclpy = pytest.importorskip("rclpy")
+    import rclpy.executors
+    from std_msgs.msg import String
+
+    from soul_ao.nodes.base import LOOP_QOS
+    from soul_ao.nodes.node_help import node_spec
+
+    d = domain()
+    env = node_env(cache_env, d)
+    tag = f"iface{os.getpid()}"
+    other = f"/ext{os.getpid()}"
+    base = [sys.executable, "-m", "soul_ao.nodes.asm", "--ros-args", "-p", overrides_parameter(INTEGRATOR)]
+    plain = subprocess.Popen([*base, "-r", f"__node:=asm_{tag}"], env=env, cwd=REPO, stdout=subprocess.PIPE,
+                             stderr=subprocess.STDOUT, text=True, start_new_session=True)
+    remapped = subprocess.Popen([*base, "-r", f"__node:=asm_{tag}", "-r", f"__ns:={other}"], env=env, cwd=REPO,
+                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
+    context = rclpy.Context()
+    rclpy.init(context=context, domain_id=d)
+    probe = rclpy.create_node(f"probe_{tag}", context=context)
+    executor = rclpy.executors.SingleThreadedExecutor(context=context)
+    executor.add_node(probe)
+    diagnostics: list[dict] = []
+    # a subscriber built with the loop topics' QoS (transient-local): must match the diagnostics writer
+    probe.create_subscription(String, "/soul/loop_diagnostics", lambda m: diagnostics.append(json.loads(m.data)),
+                              LOOP_QOS)
+    try:
+        expected = {("/soul", f"asm_{tag}"), (other, f"asm_{tag}")}
+        deadline = time.monotonic() + 60
+        found: set = set()
+        while time.monotonic() < deadline:
+            executor.spin_once(timeout_sec=0.1)
+            found = {(ns, n) for n, ns in probe.get_node_names_and_namespaces()} & expected
+            mine = [x for x in diagnostics if x["node"] == f"/soul/asm_{tag}"]
+            if found == expected and mine:
+                break
+        assert found == expected, found
+        assert [x for x in diagnostics if x["node"] == f"/soul/asm_{tag}"], "no loop_diagnostics with the loop QoS"
+        topics = {t for t, _ in probe.get_publisher_names_and_types_by_node(f"asm_{tag}", "/soul")}
+        documented = {f"/soul/{t}" for t, _, _ in node_spec("asm", load_config(None, INTEGRATOR))["outputs"]}
+        assert documented | {"/soul/loop_events", "/soul/loop_diagnostics"} <= topics, topics
+        assert not {t for t in topics if t.startswith("/soul/") and t not in documented} - {
+            "/soul/loop_events", "/soul/loop_diagnostics"}, topics
+        subscribed = {t for t, _ in probe.get_subscriber_names_and_types_by_node(f"asm_{tag}", "/soul")}
+        assert "/soul/actuator_commands" in subscribed
+        remapped_topics = {t for t, _ in probe.get_publisher_names_and_types_by_node(f"asm_{tag}", other)}
+        assert f"{other}/actuator_positions" in remapped_topics and "/soul/actuator_positions" not in remapped_topics
+    finally:
+        executor.shutdown()
+        probe.destroy_node()
+        context.try_shutdown()
+        logs = stop(plain) + stop(remapped)
+    assert plain.returncode == 0 and remapped.returncode == 0, logs
+
+
+# --- determinism however a node is started ---------------------------------------------------------
+def run_turbulence_source(cache_env, n_frames: int, env: dict[str, str], d: int, namespace: str) -> np.ndarray:
+    """turbulence_modes of frames 0..n-1 from a turbulence_source fed flat positions by this test."""
+    import rclpy
+
+    from soul_ao.frame_messages import make_array_message
+    from soul_ao.nodes.base import LOOP_QOS
+    from soul_ao.nodes.graph import LoopMonitor
+    from std_msgs.msg import Float32MultiArray
+
+    with LoopMonitor(("turbulence_modes",), namespace=namespace, domain_id=d) as monitor:
+        context = rclpy.Context()
+        rclpy.init(context=context, domain_id=d)
+        feeder = rclpy.create_node("flat_mirror", namespace=namespace, context=context)
+        pub = feeder.create_publisher(Float32MultiArray, "actuator_positions", LOOP_QOS)
+        flat = np.zeros(672)
+        pub.publish(make_array_message(0, flat, ("actuators",)))          # the start frame, then all the others
+        pub.publish(make_array_message(n_frames - 1, flat, ("actuators",)))
+        proc = subprocess.Popen([sys.executable, "-m", "soul_ao.nodes.turbulence_source", "--ros-args",
+                                 "-r", f"__ns:={namespace}", "-p", overrides_parameter(INTEGRATOR),
+                                 "-p", f"max_frames:={n_frames}"], env=env, cwd=REPO, stdout=subprocess.PIPE,
+                                stderr=subprocess.STDOUT, text=True, start_new_session=True)
+        try:
+            ok = monitor.wait_for("turbulence_modes", n_frames, 90)
+        finally:
+            log = stop(proc)
+            feeder.destroy_node()
+            context.try_shutdown()
+        assert ok, log
+        return monitor.array("turbulence_modes", range(n_frames))
+
+
+def test_same_seed_same_bits_however_the_node_is_started(cache_env):
+    """A hand-started node (no BLAS variable: OpenBLAS would use every core) gives the in-process bits.
+
+    The in-process reference runs one BLAS thread (test/conftest.py). Before the fix the node set
+    OPENBLAS_NUM_THREADS after numpy was imported, and on this 2-core machine 17 of 1500 values of
+    the first 10 frames differed by an ulp.
+    """
+    from soul_ao.stages import TurbulenceStage
+
+    n = 12
+    stage = TurbulenceStage(SoulSystem.build(load_config(None, INTEGRATOR)))
+    reference = np.stack([stage.step().modes_nm for _ in range(n)])
+    by_hand = run_turbulence_source(cache_env, n, node_env(cache_env, d := domain()), d, f"/det{os.getpid()}")
+    np.testing.assert_array_equal(by_hand, reference)
