@@ -1,5 +1,6 @@
 """The graph's interface as a contract (docs/interface.md): what a user who brings their own node relies on.
 
+- ``soul-ao calibrate --export``: the exported B and M give the built-in controller's command;
 - every node executable answers ``--help`` with its parameters, topics and defaults, without ROS;
 - a node started plainly sits in ``/soul`` (a remap still wins), publishes what its help says, and
   its ``loop_diagnostics`` reach a subscriber built with the loop topics' QoS;
@@ -23,8 +24,9 @@ import numpy as np
 import pytest
 import yaml
 
+from soul_ao.commands.calibrate import export_calibration
 from soul_ao.config import load_config
-from soul_ao.system import SoulSystem
+from soul_ao.system import SoulSystem, make_controller
 
 REPO = Path(__file__).resolve().parents[1]
 SMALL = ("wfs.n_subapertures=20", "wfs.pupil_separation_subap=24", "wfs.detector_pixels=60",
@@ -53,6 +55,13 @@ def cache_env(tmp_path_factory):
         os.environ["SOUL_AO_CACHE"] = old
 
 
+@pytest.fixture(scope="module")
+def export(cache_env, tmp_path_factory):
+    out = tmp_path_factory.mktemp("export")
+    export_calibration(SoulSystem.build(load_config(None, INTEGRATOR)), out)
+    return out
+
+
 def overrides_parameter(overrides) -> str:
     return "overrides:=[" + ",".join(f"'{o}'" for o in overrides) + "]"
 
@@ -77,6 +86,63 @@ def stop(proc: subprocess.Popen) -> str:
         os.killpg(proc.pid, signal.SIGKILL)
         out, _ = proc.communicate(timeout=10)
     return out or ""
+
+
+# --- calibration export ----------------------------------------------------------------------------
+def test_export_manifest_describes_the_arrays_and_the_configuration(export, cache_env):
+    manifest = yaml.safe_load((export / "manifest.yaml").read_text())
+    config = load_config(None, INTEGRATOR)
+    assert manifest["format"] == "soul_ao-calibration-export"
+    assert manifest["configuration_digest"] == config.digest()
+    # configuration.yaml loads back to the same configuration
+    assert load_config(export / manifest["configuration_file"]).digest() == config.digest()
+    with np.load(export / manifest["arrays_file"]) as cal:
+        for name, spec in manifest["arrays"].items():
+            assert list(cal[name].shape) == spec["shape"], name
+            assert spec["units"] and spec["meaning"]
+        system = SoulSystem.build(config)
+        np.testing.assert_array_equal(cal["D"], system.wfs.interaction)
+        assert cal["B"].shape == (120, manifest["keys"]["n_slopes"]) and cal["M"].shape == (672, 120)
+        # B inverts D on the controlled modes (B D = I): B s of the slopes of +a on mode j is +a on mode j
+        np.testing.assert_allclose(cal["B"] @ cal["D"][:, :120], np.eye(120), atol=1e-8)
+        # M makes mirror shapes whose OPD has the modal coefficients m: positions -> modes of M m = m
+        modes = system.wfs.positions_to_modes.astype(np.float64) @ cal["M"]
+        np.testing.assert_allclose(modes[:120], np.eye(120), atol=1e-5)
+    # the cache files named are those of this configuration, and exist
+    assert set(manifest["cache_files"]) == {"kl_basis", "interaction"}
+    for path in manifest["cache_files"].values():
+        assert Path(path).is_file() and Path(path).parent == Path(cache_env["SOUL_AO_CACHE"])
+    assert {"residual", "controller", "modal_coefficients", "actuator_commands", "slopes"} <= set(manifest["conventions"])
+
+
+def test_exported_b_and_m_give_the_built_in_controllers_command(export):
+    """c = M (f m + g B s) from the export equals soul_ao.physics.controller's, to float32 rounding."""
+    config = load_config(None, INTEGRATOR)
+    system = SoulSystem.build(config)
+    rtc = make_controller(config, system.basis, system.wfs.interaction)
+    rng = np.random.default_rng(3)
+    with np.load(export / "calibration.npz") as cal:
+        b, m2c, g, f = cal["B"], cal["M"], cal["gain"], cal["forgetting_factor"]
+    m = np.zeros(b.shape[0])
+    for _ in range(3):                                   # a few steps: the integrator state too
+        slopes = (system.wfs.interaction @ rng.normal(0, 50, system.basis.n_modes)).astype(np.float32)
+        ours = m2c @ (m := f * m + g * (b @ slopes.astype(np.float64)))
+        theirs = rtc.step(slopes)
+        scale = np.abs(theirs).max()
+        assert scale > 1.0
+        np.testing.assert_allclose(ours, theirs, rtol=0, atol=2e-6 * scale)
+        np.testing.assert_allclose(m, rtc.modal_command, rtol=0, atol=2e-6 * np.abs(m).max())
+
+
+def test_calibrate_cli_exports(cache_env, tmp_path):
+    out = tmp_path / "cli"
+    args = [sys.executable, "-m", "soul_ao.cli", "calibrate", *[a for o in INTEGRATOR for a in ("--set", o)],
+            "--export", str(out)]
+    done = subprocess.run(args, env={**os.environ, **cache_env}, capture_output=True, text=True, timeout=120,
+                          cwd=REPO)
+    assert done.returncode == 0, done.stderr
+    assert (out / "calibration.npz").is_file() and (out / "manifest.yaml").is_file()
+    assert load_config(None, INTEGRATOR).digest() in done.stdout
 
 
 # --- --help ----------------------------------------------------------------------------------------

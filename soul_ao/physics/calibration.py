@@ -64,6 +64,8 @@ class CalibrationCache:
 
     def __init__(self, directory: str | Path | None = None) -> None:
         self.directory = Path(directory) if directory else default_cache_dir()
+        #: name -> file of every entry this cache served or built (what a system built from it uses).
+        self.used: dict[str, Path] = {}
 
     @staticmethod
     def key(description: dict) -> str:
@@ -127,6 +129,7 @@ class CalibrationCache:
                      expected: dict[str, tuple[int, ...] | None]) -> dict[str, np.ndarray]:
         """Load a valid entry, or build, save and return it."""
         key = self.key(description)
+        self.used[name] = self.path(name, key)
         arrays = self.load(name, key, expected)
         if arrays is None:
             arrays = build()
