@@ -4,7 +4,9 @@
 - every node executable answers ``--help`` with its parameters, topics and defaults, without ROS;
 - a node started plainly sits in ``/soul`` (a remap still wins), publishes what its help says, and
   its ``loop_diagnostics`` reach a subscriber built with the loop topics' QoS;
-- one seed gives the same bits however a node is started (BLAS threads).
+- one seed gives the same bits however a node is started (BLAS threads);
+- examples/: a third-party modal integrator in place of ``controller`` gives the built-in
+  integrator's residual and SR in lock-step; the foreign telemetry reader's summary is right.
 
 Small configuration (20x20 sub-apertures, 150 modes, 120 controlled, fast WFS); every ROS test has
 its own ROS_DOMAIN_ID and namespace; every process is killed by its process group.
@@ -285,3 +287,58 @@ def test_same_seed_same_bits_however_the_node_is_started(cache_env):
     reference = np.stack([stage.step().modes_nm for _ in range(n)])
     by_hand = run_turbulence_source(cache_env, n, node_env(cache_env, d := domain()), d, f"/det{os.getpid()}")
     np.testing.assert_array_equal(by_hand, reference)
+
+
+# --- examples --------------------------------------------------------------------------------------
+def test_example_controller_in_place_of_controller_gives_the_built_in_integrators_residual_and_sr(
+        cache_env, export, tmp_path):
+    pytest.importorskip("rclpy")
+    from soul_ao.loop import LockstepLoop
+    from soul_ao.nodes.graph import LoopGraph, LoopMonitor
+
+    n_frames = 150
+    loop = LockstepLoop(SoulSystem.build(load_config(None, INTEGRATOR)))
+    results = [loop.step() for _ in range(n_frames)]
+    ref_residual = np.stack([r.wfs.residual_modes_nm for r in results]).astype(np.float64)
+    ref_sr = np.array([r.wfs.strehl for r in results])
+    ref_turbulence = np.stack([r.turbulence.modes_nm for r in results]).astype(np.float64)
+
+    d = domain()
+    namespace = f"/ext{os.getpid()}"
+    summary = tmp_path / "reader.json"
+    env = {**cache_env, "PYTHONPATH": os.pathsep.join([str(REPO / "examples"), os.environ.get("PYTHONPATH", str(REPO))])}
+    with LoopMonitor(("residual_modes", "strehl", "turbulence_modes"), namespace=namespace, domain_id=d) as monitor:
+        graph = LoopGraph(overrides=INTEGRATOR, namespace=namespace, domain_id=d, max_frames=n_frames, env=env,
+                          observers=1)
+        graph.nodes = [n for n in graph.nodes if n.name != "controller"]
+        graph.add_node("controller", module="modal_integrator", parameters={"calibration_dir": str(export)})
+        graph.add_node("telemetry_reader", module="telemetry_reader",
+                       parameters={"frames": n_frames, "skip_frames": 50, "summary_file": str(summary),
+                                   "mode_edges": [0, 10, 50, 150]})
+        with graph:
+            # (the reader subscribes to telemetry only, which wait_for_subscribers does not count: it may
+            # match late, and gets the batches it missed from the writers' transient-local history)
+            finished = graph.wait(120)
+            codes = graph.poll()
+            logs = {n.name: graph.log(n.name) for n in graph.nodes}
+        assert finished and all(rc == 0 for _, rc in codes), (codes, logs)
+        assert monitor.wait_for("strehl", n_frames, 10)
+        residual = monitor.array("residual_modes", range(n_frames)).astype(np.float64)
+        sr = monitor.array("strehl", range(n_frames))[:, 0].astype(np.float64)
+        turbulence = monitor.array("turbulence_modes", range(n_frames))
+    np.testing.assert_array_equal(turbulence, ref_turbulence.astype(np.float32))
+    # the loop closed (the comparison is not of two open loops)
+    assert np.sqrt((ref_residual[50:] ** 2).sum(1).mean()) < 0.3 * np.sqrt((ref_turbulence[50:] ** 2).sum(1).mean())
+    # float32 rounding: the example computes in float64 where the built-in RTC uses float32 matrices
+    # (measured: residual within 1.8e-4 nm, 3 float32 ulps of the largest turbulence value; SR 1.2e-7)
+    scale = np.abs(ref_turbulence).max()
+    np.testing.assert_allclose(residual, ref_residual, rtol=0, atol=1e-6 * scale)
+    np.testing.assert_allclose(sr, ref_sr, rtol=0, atol=1e-6)
+    assert abs(sr[50:].mean() - ref_sr[50:].mean()) < 1e-7
+    # the foreign reader's running SR and residual per mode range
+    report = json.loads(summary.read_text())
+    assert report["frames"] == n_frames - 50 and report["first_frame"] == 50
+    assert report["mean_sr"] == pytest.approx(float(np.mean(monitor_sr := sr[50:])), abs=1e-7), monitor_sr.mean()
+    for lo, hi in ((0, 10), (10, 50), (50, 150)):
+        expected = np.sqrt((residual[50:, lo:hi] ** 2).sum(1).mean())
+        assert report["residual_rms_nm"][f"{lo}-{hi - 1}"] == pytest.approx(expected, rel=1e-9)
