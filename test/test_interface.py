@@ -6,7 +6,9 @@
   its ``loop_diagnostics`` reach a subscriber built with the loop topics' QoS;
 - one seed gives the same bits however a node is started (BLAS threads);
 - examples/: a third-party modal integrator in place of ``controller`` gives the built-in
-  integrator's residual and SR in lock-step; the foreign telemetry reader's summary is right.
+  integrator's residual and SR in lock-step; the foreign telemetry reader's summary is right;
+- docs/interface.md: its signs hold in the loop, it names every topic and parameter, its QoS
+  table is the code's, and the examples import nothing of soul_ao.
 
 Small configuration (20x20 sub-apertures, 150 modes, 120 controlled, fast WFS); every ROS test has
 its own ROS_DOMAIN_ID and namespace; every process is killed by its process group.
@@ -342,3 +344,68 @@ def test_example_controller_in_place_of_controller_gives_the_built_in_integrator
     for lo, hi in ((0, 10), (10, 50), (50, 150)):
         expected = np.sqrt((residual[50:, lo:hi] ** 2).sum(1).mean())
         assert report["residual_rms_nm"][f"{lo}-{hi - 1}"] == pytest.approx(expected, rel=1e-9)
+
+
+# --- the document ----------------------------------------------------------------------------------
+DOC = REPO / "docs" / "interface.md"
+
+
+def test_documented_signs_residual_and_strehl_hold_in_the_loop():
+    """residual(k) = turbulence(k) - m(k - d) on the controlled modes; strehl = Marechal of the full residual."""
+    from soul_ao.loop import LockstepLoop
+    from soul_ao.physics.science import SCIENCE_BANDS_NM
+
+    config = load_config(None, INTEGRATOR)
+    loop = LockstepLoop(SoulSystem.build(config))
+    results = [loop.step() for _ in range(60)]
+    d, n = config.loop.delay_frames, config.controller.n_controlled
+    lam = SCIENCE_BANDS_NM[config.science.band]
+    for k in range(d, 60):
+        turbulence = results[k].turbulence.modes_nm.astype(np.float64)
+        expected = turbulence[:n] - results[k - d].controller.modal_command_nm.astype(np.float64)
+        scale = np.abs(turbulence).max()
+        np.testing.assert_allclose(results[k].wfs.residual_modes_nm[:n], expected, rtol=0, atol=2e-5 * scale)
+        wfs = results[k].wfs
+        modal = float((wfs.residual_modes_nm.astype(np.float64) ** 2).sum())
+        assert wfs.residual_rms_nm ** 2 >= modal * (1 - 1e-6)                  # fitting error included
+        assert wfs.strehl == pytest.approx(np.exp(-(2 * np.pi * wfs.residual_rms_nm / lam) ** 2), rel=1e-12)
+
+
+def test_document_names_every_topic_and_parameter_and_its_qos_table_is_the_code():
+    from soul_ao.nodes.base import DIAGNOSTICS_QOS, EVENTS_QOS, LOOP_QOS
+    from soul_ao.nodes.node_help import COMMON_PARAMETERS, node_spec
+    from rclpy.qos import DurabilityPolicy, ReliabilityPolicy
+
+    text = DOC.read_text()
+    config = load_config(None, (*INTEGRATOR, "wfs.model=pyramid"))       # every topic, wfs_frame too
+    for name in NODES:
+        spec = node_spec(name, config)
+        for topic, _, _ in (*spec["inputs"], *spec["outputs"]):
+            assert f"`{topic}`" in text, (name, topic)
+        for parameter, *_ in (*COMMON_PARAMETERS, *spec["parameters"]):
+            assert f"`{parameter}`" in text, (name, parameter)
+    rows = {}
+    for line in text.splitlines():
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        if len(cells) == 4 and cells[1] in ("reliable", "best effort"):
+            rows[cells[0]] = cells[1:]
+
+    def described(qos):
+        return ["reliable" if qos.reliability == ReliabilityPolicy.RELIABLE else "best effort",
+                f"keep-last {qos.depth}",
+                "transient-local" if qos.durability == DurabilityPolicy.TRANSIENT_LOCAL else "volatile"]
+
+    assert rows["every array topic (loop, telemetry, images)"] == described(LOOP_QOS)
+    assert rows["`loop_events`"] == described(EVENTS_QOS)
+    assert rows["`loop_diagnostics`"] == described(DIAGNOSTICS_QOS)
+
+
+def test_examples_use_only_the_documented_interface():
+    """The templates import nothing of soul_ao: the export, the topics and the document are enough."""
+    import ast
+
+    for path in sorted((REPO / "examples").glob("*.py")):
+        tree = ast.parse(path.read_text())
+        modules = {a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names}
+        modules |= {n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.module}
+        assert not {m for m in modules if m.split(".")[0] == "soul_ao"}, (path.name, modules)
