@@ -62,6 +62,8 @@ PACING_MODES = ("lockstep", "realtime")
 #: Messages each publisher keeps (and hands to a late-joining subscriber): the slack a slow subscriber
 #: (recorder, monitor) has before a reliable keep-last publisher overwrites what it has not taken yet.
 LOOP_HISTORY_DEPTH = 100
+#: Frames of history each telemetry writer keeps at least (whatever the batch size).
+TELEMETRY_HISTORY_FRAMES = 2000
 #: QoS of every loop topic (see the module docstring for why transient-local).
 LOOP_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=LOOP_HISTORY_DEPTH, reliability=ReliabilityPolicy.RELIABLE,
                       durability=DurabilityPolicy.TRANSIENT_LOCAL)
@@ -249,14 +251,20 @@ class LoopNode(Node):
         """Apply validated changes at the boundary of ``frame``."""
 
     # --- topics ----------------------------------------------------------------------------------
-    def array_publisher(self, topic: str) -> Any:
-        pub = self.create_publisher(Float32MultiArray, topic, LOOP_QOS)
+    def array_publisher(self, topic: str, depth: int = LOOP_HISTORY_DEPTH) -> Any:
+        qos = LOOP_QOS if depth == LOOP_HISTORY_DEPTH else QoSProfile(
+            history=LOOP_QOS.history, depth=depth, reliability=LOOP_QOS.reliability, durability=LOOP_QOS.durability)
+        pub = self.create_publisher(Float32MultiArray, topic, qos)
         self._publishers_by_topic[topic] = pub
         return pub
 
     def telemetry_publisher(self, topic: str, shape: tuple[int, ...], labels: Sequence[str]) -> "TelemetryBatch":
-        """A telemetry topic: frames of ``shape`` published in batches of ``telemetry.batch_frames``."""
-        self.array_publisher(topic)
+        """A telemetry topic: frames of ``shape`` published in batches of ``telemetry.batch_frames``.
+
+        Its writer keeps the last :data:`TELEMETRY_HISTORY_FRAMES` frames at least (in batches), so
+        a recorder whose reader matched late still records the run from its first frame.
+        """
+        self.array_publisher(topic, max(LOOP_HISTORY_DEPTH, -(-TELEMETRY_HISTORY_FRAMES // self.batch_frames)))
         batch = TelemetryBatch(self, topic, shape, labels, self.batch_frames)
         self._telemetry.append(batch)
         return batch
