@@ -1,7 +1,11 @@
 """Benchmark of the ROS 2 node graph: real-time rate held, per-hop latency, CPU per node; lock-step speed.
 
 Usage: python bench/bench_graph.py [--duration 60] [--rates 500,750,1000,1250] [--lockstep-frames 300]
-       [--models fast,shack_hartmann,pyramid] [--set key=value ...]
+       [--models fast,shack_hartmann,pyramid] [--record] [--set key=value ...]
+
+With ``--record`` the recorder runs in every graph (to a temporary bag). The in-process lock-step
+rate of the same configuration is measured first, in the same run, and every rate is also given
+as a ratio to it.
 
 Real time: for each rate (ascending) the graph runs ``--duration`` s in ``realtime`` pacing (SOUL
 scale by default: 40x40, 500 controlled modes, 672 actuators, fast WFS model); reported: frames,
@@ -18,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import tempfile
 import time
 
 import numpy as np
@@ -25,7 +30,7 @@ import numpy as np
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 from soul_ao.config import load_config  # noqa: E402
-from soul_ao.nodes.graph import LoopGraph, LoopMonitor  # noqa: E402
+from soul_ao.nodes.graph import LOOP_NODES, LoopGraph, LoopMonitor  # noqa: E402
 from soul_ao.nodes.ros_env import unique_domain_id  # noqa: E402
 from soul_ao.system import SoulSystem  # noqa: E402
 
@@ -55,15 +60,29 @@ def wait_started(graph: LoopGraph, monitor: LoopMonitor, timeout_s: float = 120)
         raise SystemExit("the loop did not start:\n" + "\n".join(graph.log(n.name)[-500:] for n in graph.nodes))
 
 
-def realtime(overrides: list[str], rate: float, duration_s: float) -> dict:
+def in_process_fps(overrides: list[str], n_frames: int = 500) -> float:
+    """Frames/s of the in-process lock-step loop (fast model unless overridden), after 20 frames."""
+    from soul_ao.loop import LockstepLoop
+
+    loop = LockstepLoop(SoulSystem.build(load_config(None, overrides)))
+    loop.run(20)
+    return loop.run(n_frames).frames_per_s
+
+
+def recorder_parameters(record: bool, tmp: str) -> dict:
+    return {"recorder": {"output": os.path.join(tmp, "bag")}} if record else {}
+
+
+def realtime(overrides: list[str], rate: float, duration_s: float, record: bool = False) -> dict:
     domain = unique_domain_id(int(rate))
     ov = [*overrides, f"loop.frame_rate_hz={rate}"]
     config = load_config(None, ov)
     SoulSystem.build(config)
     topics = [h[0] for h in HOPS] + ["actuator_positions"]
-    with LoopMonitor(topics, domain_id=domain, keep_values=False) as monitor, \
-            LoopGraph(overrides=ov, pacing="realtime", domain_id=domain,
-                      node_parameters={"asm": {"mirror_opd_every": 1}}) as graph:
+    with tempfile.TemporaryDirectory() as tmp, LoopMonitor([*topics, "strehl"], domain_id=domain,
+                                                           keep_values=False) as monitor, \
+            LoopGraph(overrides=ov, pacing="realtime", domain_id=domain, with_recorder=record,
+                      node_parameters=recorder_parameters(record, tmp)) as graph:
         wait_started(graph, monitor)
         time.sleep(1.0)                                       # let start-up transients pass
         diag0 = {k: dict(v) for k, v in monitor.diagnostics.items()}
@@ -77,6 +96,8 @@ def realtime(overrides: list[str], rate: float, duration_s: float) -> dict:
         time.sleep(1.5)                                       # one more diagnostics period
         diag = monitor.diagnostics
         dead = graph.poll()
+        opened = [e for e in monitor.events if e.get("event") == "loop_opened"]
+        sr = float(monitor.last["strehl"][1][0]) if "strehl" in monitor.last else float("nan")
     delta = {}
     for key in ("missed", "late"):
         delta[key] = sum(d.get(key, 0) - diag0.get(n, {}).get(key, 0) for n, d in diag.items())
@@ -84,19 +105,20 @@ def realtime(overrides: list[str], rate: float, duration_s: float) -> dict:
     seen = sum(1 for k in monitor.stamps["slopes"] if first <= k <= last)
     return {"rate": rate, "frames": frames, "achieved_hz": frames / elapsed, "missed": delta["missed"],
             "late": delta["late"], "lost": max(frames + 1 - seen, 0), "latency": hop_latencies(monitor, config.loop.delay_frames),
-            "cpu": cpu, "dead": dead}
+            "cpu": cpu, "dead": dead, "opened": opened, "sr": sr}
 
 
-def lockstep(overrides: list[str], model: str, n_frames: int) -> dict:
+def lockstep(overrides: list[str], model: str, n_frames: int, record: bool = False) -> dict:
     ov = [*overrides, f"wfs.model={model}"]
     config = load_config(None, ov)
     SoulSystem.build(config)
     domain = unique_domain_id(hash(model) % 50)
-    with LoopMonitor(["slopes"], domain_id=domain, keep_values=False) as monitor, \
-            LoopGraph(overrides=ov, domain_id=domain, max_frames=n_frames) as graph:
+    with tempfile.TemporaryDirectory() as tmp, LoopMonitor(["slopes"], domain_id=domain, keep_values=False) as monitor, \
+            LoopGraph(overrides=ov, domain_id=domain, max_frames=n_frames, with_recorder=record,
+                      node_parameters=recorder_parameters(record, tmp)) as graph:
         wait_started(graph, monitor, 300)
         k0 = max(monitor.stamps["slopes"])
-        graph.wait(3600)
+        graph.wait(3600, LOOP_NODES)
         k1 = max(monitor.stamps["slopes"])
         t1 = max(s[1] for s in monitor.stamps["slopes"].values()) * 1e-9
         t_first = monitor.stamps["slopes"][k0][1] * 1e-9
@@ -110,24 +132,31 @@ def main() -> None:
     parser.add_argument("--rates", default="500,750,1000,1250", help="real-time rates to try, Hz")
     parser.add_argument("--lockstep-frames", type=int, default=300)
     parser.add_argument("--models", default="fast,shack_hartmann,pyramid")
+    parser.add_argument("--record", action="store_true", help="run the recorder in every graph")
     parser.add_argument("--set", dest="overrides", action="append", default=[])
     args = parser.parse_args()
     best = None
+    reference = in_process_fps(args.overrides)
+    print(f"machine: {os.cpu_count()} cores; in-process lock-step loop (fast model): {reference:.0f} frames/s; "
+          f"recorder {'on' if args.record else 'off'}")
     print(f"real time, {args.duration:g} s per rate, overrides {args.overrides or 'none (SOUL scale)'}")
     for rate in [float(r) for r in args.rates.split(",") if r]:
-        r = realtime(args.overrides, rate, args.duration)
+        r = realtime(args.overrides, rate, args.duration, args.record)
         lat = "  ".join(f"{hop}: {m:.2f}/{p:.2f}" for hop, (m, p) in r["latency"].items())
         cpu = " ".join(f"{n}={c:.0f}%" for n, c in r["cpu"].items())
-        print(f"{rate:6.0f} Hz: {r['frames']} frames ({r['achieved_hz']:.0f} Hz), missed {r['missed']}, "
-              f"late {r['late']}, lost {r['lost']}; latency ms median/p99 {lat}; CPU {cpu}"
+        print(f"{rate:6.0f} Hz (x{rate / reference:.2f} of in-process): {r['frames']} frames ({r['achieved_hz']:.0f} Hz), "
+              f"missed {r['missed']}, late {r['late']}, lost {r['lost']} ({100 * (r['missed'] + r['late'] + r['lost']) / max(r['frames'], 1):.2f} %); "
+              f"{'loop OPENED by the safety' if r['opened'] else 'loop closed'}, last SR {r['sr']:.3f}; "
+              f"latency ms median/p99 {lat}; CPU {cpu}"
               + (f"; DIED {r['dead']}" if r["dead"] else ""), flush=True)
         if r["missed"] == 0 and r["late"] == 0 and r["lost"] == 0 and not r["dead"]:
             best = rate
     print(f"highest real-time rate held without a missed deadline: {best if best else 'none'} Hz")
     for model in [m for m in args.models.split(",") if m]:
-        r = lockstep(args.overrides, model, args.lockstep_frames)
+        r = lockstep(args.overrides, model, args.lockstep_frames, args.record)
         print(f"lock-step {model:15s}: {r['fps']:7.1f} frames/s ({r['frames']} frames, x{r['realtime_factor']:.3f} "
-              f"of real time at the configured rate)", flush=True)
+              f"of real time at the configured rate" + (f", x{r['fps'] / reference:.2f} of in-process" if model == "fast" else "")
+              + ")", flush=True)
 
 
 if __name__ == "__main__":

@@ -45,7 +45,8 @@ def graph_bag(tmp_path_factory) -> tuple[Path, str]:
         # the recorder runs apart here: hold the loop until it subscribes (LoopGraph(with_recorder) does this)
         loop = graph.LoopGraph(overrides=OVERRIDES, pacing="lockstep", domain_id=domain, max_frames=N_FRAMES,
                                env={"SOUL_AO_CACHE": str(cache)},
-                               node_parameters={"turbulence_source": {"wait_for_subscribers": 2}})
+                               node_parameters={"turbulence_source": {"wait_for_subscribers": 2,
+                                                                     "wait_for_recorder": True}})
         with loop:
             finished = loop.wait(60)
             logs = {n: [ln for ln in loop.log(n).splitlines() if "RTPS" not in ln][-3:] for n in graph.LOOP_NODES}

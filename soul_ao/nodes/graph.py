@@ -4,7 +4,8 @@
 ``recorder`` when asked) as its own process, ``python -m soul_ao.nodes.<name> --ros-args ...``, with
 one parameter file for the common parameters (``config_file``, ``overrides``, ``pacing``,
 ``max_frames``) and per-node parameters, under a namespace (default ``/soul``), in its own ROS domain
-if given, with ``OPENBLAS_NUM_THREADS=1`` (bit-identical BLAS results, and 4 processes on 2 cores).
+if given, with ``OPENBLAS_NUM_THREADS=1`` (4 processes on 2 cores; each node also limits BLAS to one
+thread itself, so the same seed gives the same bits however it is started).
 Each process gets its own process group and is stopped by it (SIGINT, then SIGTERM, then SIGKILL):
 nothing is left running. Output goes to one log file per node.
 
@@ -124,8 +125,11 @@ class LoopGraph:
                                                   if with_recorder else [])]
         # The loop waits for its observers' subscriptions, so they see it from frame 0.
         audience = 1 + int(observers) + int(with_recorder)
+        source = self.parameters.setdefault("turbulence_source", {})
         if audience > 1:
-            self.parameters.setdefault("turbulence_source", {}).setdefault("wait_for_subscribers", audience)
+            source.setdefault("wait_for_subscribers", audience)
+        if with_recorder:                         # and the recorder has a reader on every topic
+            source.setdefault("wait_for_recorder", True)
         self._params_file: Path | None = None
 
     # --- nodes -----------------------------------------------------------------------------------

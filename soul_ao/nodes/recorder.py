@@ -6,8 +6,10 @@ also a ROS parameter of the same name (``output``, ``include``, ``exclude``, ``m
 ``max_bag_duration``, ``compression``, ``stop_after``, ``discovery_period``, ``qos_depth``,
 ``chunk_size``); a command-line option wins over a parameter file.
 
-- Topics are discovered every ``discovery_period`` s (0.5 s): topics that appear later are recorded
-  too. ``/rosout`` and ``/parameter_events`` are always recorded (unless ``--exclude`` names them);
+- Topics are discovered every ``discovery_period`` s (0.5 s), every 20 ms during the first
+  ``STARTUP_DISCOVERY_S`` s: topics that appear later are recorded too, and the topics of nodes that
+  come up just after the recorder are subscribed while their writers' history (transient-local)
+  still holds the loop's first frames. ``/rosout`` and ``/parameter_events`` are always recorded (unless ``--exclude`` names them);
   other topics pass the ``include``/``exclude`` regular expressions (``re.search`` on the full name);
   hidden topics (a name part starting with ``_``) are skipped.
 - Subscriptions are raw: the CDR bytes received are written as they are, never re-encoded. log
@@ -55,6 +57,9 @@ SYSTEM_TOPICS = ("/rosout", "/parameter_events")
 #: (qos_depth deep) and are all taken in the next round, so the recorder pays one wake-up per round,
 #: not one per message (their log time is the DDS receive time, not the take time).
 TAKE_PERIOD_S = 0.005
+#: Seconds after the start during which topics are discovered every STARTUP_DISCOVERY_PERIOD_S.
+STARTUP_DISCOVERY_S = 10.0
+STARTUP_DISCOVERY_PERIOD_S = 0.02
 DEFAULT_QOS_DEPTH = 10_000
 REPORT_KEY = "soul_ao.recorder.report"
 
@@ -344,7 +349,9 @@ class Recorder:
                 break
             if now >= next_discovery:
                 self.discover()
-                next_discovery = now + self.options.discovery_period
+                starting = now - start < STARTUP_DISCOVERY_S
+                next_discovery = now + (min(STARTUP_DISCOVERY_PERIOD_S, self.options.discovery_period) if starting
+                                        else self.options.discovery_period)
             if not self.subscriptions:
                 time.sleep(0.05)
                 continue

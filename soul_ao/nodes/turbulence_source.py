@@ -20,7 +20,11 @@ are lost with the process). Frames the WFS has already measured are ignored by i
 
 Audience: with ``wait_for_subscribers = n`` (default 1) the first frame is held until one of this
 node's topics has ``n`` subscribers (the WFS and ``n - 1`` observers: a recorder, a monitor), so
-that they see the loop from frame 0 (``LoopGraph(observers=...)`` sets it).
+that they see the loop from frame 0 (``LoopGraph(observers=...)`` sets it). With
+``wait_for_recorder`` (``LoopGraph(with_recorder=True)`` sets it) the first frame is also held until
+every array topic of the loop has a reader besides the loop's own (:data:`RECORDED_TOPICS`): the
+recorder discovers each node on its own schedule (DDS discovery can take seconds), and a loop topic's
+writer keeps only its last 100 frames for a reader that comes late.
 
 Live parameters: ``seeing_arcsec`` (double, ", at 500 nm), ``wind_speed_m_s`` and
 ``wind_direction_deg`` (double arrays, one value per layer).
@@ -37,6 +41,11 @@ import numpy as np
 from soul_ao.errors import ParameterError
 from soul_ao.nodes.base import LoopNode, run_node
 from soul_ao.stages import TurbulenceFrame, TurbulenceStage
+
+#: The loop's array topics and how many readers each has in the loop itself (telemetry: none).
+RECORDED_TOPICS = {"turbulence_opd": 1, "turbulence_modes": 1, "slopes": 1, "actuator_commands": 1,
+                   "actuator_positions": 2, "asm_limits": 1, "residual_modes": 0, "strehl": 0,
+                   "modal_measurement": 0, "modal_command": 0, "actuator_forces": 0}
 
 
 class TurbulenceSourceNode(LoopNode):
@@ -64,7 +73,8 @@ class TurbulenceSourceNode(LoopNode):
         self.subscribe_array("actuator_positions", (self.system.asm.n_actuators,), self.on_positions)
         self.t0: float | None = None
         self.wait_for_subscribers = int(self.declare_parameter("wait_for_subscribers", 1).value)
-        self.audience_ready = self.wait_for_subscribers <= 0
+        self.wait_for_recorder = bool(self.declare_parameter("wait_for_recorder", False).value)
+        self.audience_ready = self.wait_for_subscribers <= 0 and not self.wait_for_recorder
         self.get_logger().info(f"turbulence source ready ({self.pacing}, {self.config.loop.frame_rate_hz:g} Hz, "
                                f"seeing {atm.seeing_arcsec}\")")
 
@@ -80,12 +90,19 @@ class TurbulenceSourceNode(LoopNode):
         if self.audience_ready:
             return
         counts = [self._publishers_by_topic[t].get_subscription_count() for t in ("turbulence_opd", "turbulence_modes")]
-        if max(counts) >= self.wait_for_subscribers:
+        if max(counts) >= self.wait_for_subscribers and (not self.wait_for_recorder or self.recorder_ready()):
             self.audience_ready = True
             self.destroy_timer(self.audience_timer)
             self.get_logger().info(f"{max(counts)} subscribers: starting")
             if self.pacing == "lockstep":
                 self.release()
+
+    def recorder_ready(self) -> bool:
+        """Whether every array topic of the loop has a reader besides the loop's own ones."""
+        images = ("mirror_opd", "wfs_frame") if self.config.wfs.model == "pyramid" else ("mirror_opd",)
+        topics = {**RECORDED_TOPICS, **{t: 0 for t in images if self.image_every}}
+        return all(self.count_subscribers(self.resolve_topic_name(t)) > loop_readers
+                   for t, loop_readers in topics.items())
 
     # --- parameters ------------------------------------------------------------------------------
     def validate_changes(self, changes: dict[str, Any], merged: dict[str, Any]) -> None:
