@@ -15,7 +15,8 @@ mirror because the command came after its d-frame deadline + frames lost), per-h
 turbulence_modes(k) -> slopes(k) -> actuator_commands(k) -> actuator_positions(k+d)) and CPU per node
 (% of one core, from /proc/<pid>/stat). The highest rate with no missed deadline is quoted.
 Lock-step: frames/s of a ``--lockstep-frames`` run per WFS model (and its real-time factor).
-The monitor that measures the latencies runs in this process and takes CPU from the same 2 cores.
+With ``--latency`` a monitor in this process also reads the loop topics to time each hop: it takes
+CPU from the same 2 cores (without it, frames are counted on the batched strehl telemetry).
 """
 
 from __future__ import annotations
@@ -55,8 +56,8 @@ def hop_latencies(monitor: LoopMonitor, delay: int) -> dict[str, list[float]]:
     return out
 
 
-def wait_started(graph: LoopGraph, monitor: LoopMonitor, timeout_s: float = 120) -> None:
-    if not monitor.wait_for("slopes", 5, timeout_s):
+def wait_started(graph: LoopGraph, monitor: LoopMonitor, timeout_s: float = 120, topic: str = "slopes") -> None:
+    if not monitor.wait_for(topic, 5, timeout_s):
         raise SystemExit("the loop did not start:\n" + "\n".join(graph.log(n.name)[-500:] for n in graph.nodes))
 
 
@@ -73,26 +74,35 @@ def recorder_parameters(record: bool, tmp: str) -> dict:
     return {"recorder": {"output": os.path.join(tmp, "bag")}} if record else {}
 
 
-def realtime(overrides: list[str], rate: float, duration_s: float, record: bool = False) -> dict:
+#: --composed: turbulence + WFS in one process, controller + ASM in another (see soul_ao.nodes.composed).
+TWO_PROCESSES = [("turbulence_source", "wfs_camera"), ("controller", "asm")]
+
+
+def realtime(overrides: list[str], rate: float, duration_s: float, record: bool = False,
+             latency: bool = False, composed: bool = False) -> dict:
     domain = unique_domain_id(int(rate))
     ov = [*overrides, f"loop.frame_rate_hz={rate}"]
     config = load_config(None, ov)
     SoulSystem.build(config)
-    topics = [h[0] for h in HOPS] + ["actuator_positions"]
+    # Frames are counted on the strehl telemetry (batched: cheap to watch); the per-hop latency needs
+    # the loop topics themselves, whose every message costs this process CPU taken from the graph.
+    topics = [*(h[0] for h in HOPS), "actuator_positions"] if latency else []
+    clock = "turbulence_modes" if latency else "strehl"
     with tempfile.TemporaryDirectory() as tmp, LoopMonitor([*topics, "strehl"], domain_id=domain,
                                                            keep_values=False) as monitor, \
             LoopGraph(overrides=ov, pacing="realtime", domain_id=domain, with_recorder=record,
-                      node_parameters=recorder_parameters(record, tmp)) as graph:
-        wait_started(graph, monitor)
+                      node_parameters=recorder_parameters(record, tmp),
+                      **({"composed": TWO_PROCESSES} if composed else {})) as graph:
+        wait_started(graph, monitor, topic="strehl")
         time.sleep(1.0)                                       # let start-up transients pass
         diag0 = {k: dict(v) for k, v in monitor.diagnostics.items()}
         cpu0 = {n.name: cpu_seconds(n.pid) for n in graph.nodes}
-        first = max(monitor.stamps["turbulence_modes"])
+        first = max(monitor.stamps[clock])
         t0 = time.monotonic()
         time.sleep(duration_s)
         elapsed = time.monotonic() - t0
         cpu = {n.name: 100 * (cpu_seconds(n.pid) - cpu0[n.name]) / elapsed for n in graph.nodes}
-        last = max(monitor.stamps["turbulence_modes"])
+        last = max(monitor.stamps[clock])
         time.sleep(1.5)                                       # one more diagnostics period
         diag = monitor.diagnostics
         dead = graph.poll()
@@ -102,9 +112,10 @@ def realtime(overrides: list[str], rate: float, duration_s: float, record: bool 
     for key in ("missed", "late"):
         delta[key] = sum(d.get(key, 0) - diag0.get(n, {}).get(key, 0) for n, d in diag.items())
     frames = last - first
-    seen = sum(1 for k in monitor.stamps["slopes"] if first <= k <= last)
+    seen = sum(1 for k in monitor.stamps["strehl"] if first <= k <= last)
     return {"rate": rate, "frames": frames, "achieved_hz": frames / elapsed, "missed": delta["missed"],
-            "late": delta["late"], "lost": max(frames + 1 - seen, 0), "latency": hop_latencies(monitor, config.loop.delay_frames),
+            "late": delta["late"], "lost": max(frames + 1 - seen, 0),
+            "latency": hop_latencies(monitor, config.loop.delay_frames) if latency else {},
             "cpu": cpu, "dead": dead, "opened": opened, "sr": sr}
 
 
@@ -133,21 +144,26 @@ def main() -> None:
     parser.add_argument("--lockstep-frames", type=int, default=300)
     parser.add_argument("--models", default="fast,shack_hartmann,pyramid")
     parser.add_argument("--record", action="store_true", help="run the recorder in every graph")
+    parser.add_argument("--composed", action="store_true",
+                        help="real time with the loop nodes in two processes (turbulence + WFS, controller + ASM)")
+    parser.add_argument("--latency", action="store_true",
+                        help="measure the per-hop latency (this process then reads 4 loop topics: costly)")
     parser.add_argument("--set", dest="overrides", action="append", default=[])
     args = parser.parse_args()
     best = None
     reference = in_process_fps(args.overrides)
     print(f"machine: {os.cpu_count()} cores; in-process lock-step loop (fast model): {reference:.0f} frames/s; "
           f"recorder {'on' if args.record else 'off'}")
-    print(f"real time, {args.duration:g} s per rate, overrides {args.overrides or 'none (SOUL scale)'}")
+    print(f"real time, {args.duration:g} s per rate, overrides {args.overrides or 'none (SOUL scale)'}"
+          + ("; loop nodes in two processes (turbulence + WFS, controller + ASM)" if args.composed else ""))
     for rate in [float(r) for r in args.rates.split(",") if r]:
-        r = realtime(args.overrides, rate, args.duration, args.record)
+        r = realtime(args.overrides, rate, args.duration, args.record, args.latency, args.composed)
         lat = "  ".join(f"{hop}: {m:.2f}/{p:.2f}" for hop, (m, p) in r["latency"].items())
         cpu = " ".join(f"{n}={c:.0f}%" for n, c in r["cpu"].items())
         print(f"{rate:6.0f} Hz (x{rate / reference:.2f} of in-process): {r['frames']} frames ({r['achieved_hz']:.0f} Hz), "
               f"missed {r['missed']}, late {r['late']}, lost {r['lost']} ({100 * (r['missed'] + r['late'] + r['lost']) / max(r['frames'], 1):.2f} %); "
               f"{'loop OPENED by the safety' if r['opened'] else 'loop closed'}, last SR {r['sr']:.3f}; "
-              f"latency ms median/p99 {lat}; CPU {cpu}"
+              + (f"latency ms median/p99 {lat}; " if lat else "") + f"CPU {cpu}"
               + (f"; DIED {r['dead']}" if r["dead"] else ""), flush=True)
         if r["missed"] == 0 and r["late"] == 0 and r["lost"] == 0 and not r["dead"]:
             best = rate

@@ -83,12 +83,13 @@ def graph_lockstep(overrides: list[str], n_frames: int, record: bool, seed: int,
         parameters = {"recorder": {"output": os.path.join(tmp, "bag")}} if record else {}
         with LoopMonitor(["strehl"], domain_id=domain, keep_values=False) as monitor, \
                 LoopGraph(overrides=overrides, domain_id=domain, max_frames=n_frames, with_recorder=record,
-                          node_parameters=parameters, composed=composed) as graph:
+                          node_parameters=parameters, **({"composed": composed} if composed else {})) as graph:
             k0, t0 = _wait_frame(monitor, "strehl", 100, 300)
             cpu0 = {n.name: cpu_seconds(n.pid) for n in graph.nodes}
             k1, t1 = _wait_frame(monitor, "strehl", n_frames - 60, 600)
             cpu1 = {n.name: cpu_seconds(n.pid) for n in graph.nodes}
-            graph.wait(60, [n.name for n in graph.nodes if n.name != "recorder"])
+            while any(n.name != "recorder" and n.returncode() is None for n in graph.nodes):   # loop nodes done
+                time.sleep(0.05)
     frames = max(k1 - k0, 1)
     return {"fps": frames / (t1 - t0), "cpu_ms": {n: 1e3 * (cpu1[n] - cpu0[n]) / frames for n in cpu0}}
 

@@ -31,6 +31,7 @@ import yaml
 from soul_ao.commands.calibrate import export_calibration
 from soul_ao.config import load_config
 from soul_ao.system import SoulSystem, make_controller
+from graph_support import calibration_cache
 
 REPO = Path(__file__).resolve().parents[1]
 SMALL = ("wfs.n_subapertures=20", "wfs.pupil_separation_subap=24", "wfs.detector_pixels=60",
@@ -48,15 +49,8 @@ def domain() -> int:
 
 @pytest.fixture(scope="module")
 def cache_env(tmp_path_factory):
-    directory = tmp_path_factory.mktemp("interface-calibration")
-    old = os.environ.get("SOUL_AO_CACHE")
-    os.environ["SOUL_AO_CACHE"] = str(directory)
-    SoulSystem.build(load_config(None, INTEGRATOR))
-    yield {"SOUL_AO_CACHE": str(directory)}
-    if old is None:
-        os.environ.pop("SOUL_AO_CACHE", None)
-    else:
-        os.environ["SOUL_AO_CACHE"] = old
+    with calibration_cache(tmp_path_factory.mktemp("interface-calibration"), INTEGRATOR) as env:
+        yield env
 
 
 @pytest.fixture(scope="module")

@@ -24,6 +24,7 @@ from soul_ao.nodes.graph import LoopGraph, LoopMonitor  # noqa: E402
 from soul_ao.nodes.param_client import ParamClient  # noqa: E402
 from soul_ao.nodes.ros_env import find_executable, ros_environment, unique_domain_id  # noqa: E402
 from soul_ao.system import SoulSystem  # noqa: E402
+from graph_support import calibration_cache  # noqa: E402
 
 SMALL = ("wfs.n_subapertures=20", "wfs.pupil_separation_subap=24", "wfs.detector_pixels=60",
          "modes.n_modes=150", "controller.n_controlled=120")
@@ -35,16 +36,9 @@ TOPICS = ("turbulence_modes", "slopes", "modal_command", "actuator_commands", "a
 @pytest.fixture(scope="module")
 def cache_env(tmp_path_factory):
     """A calibration cache for this module, built once here so that the nodes start fast."""
-    directory = tmp_path_factory.mktemp("node-calibration")
-    old = os.environ.get("SOUL_AO_CACHE")
-    os.environ["SOUL_AO_CACHE"] = str(directory)
     os.environ["OPENBLAS_NUM_THREADS"] = "1"     # numpy was imported already: affects children only
-    SoulSystem.build(load_config(None, SMALL))
-    yield {"SOUL_AO_CACHE": str(directory)}
-    if old is None:
-        os.environ.pop("SOUL_AO_CACHE", None)
-    else:
-        os.environ["SOUL_AO_CACHE"] = old
+    with calibration_cache(tmp_path_factory.mktemp("node-calibration"), SMALL) as env:
+        yield env
 
 
 _offsets = iter(range(0, 1000, 7))

@@ -25,6 +25,7 @@ from soul_ao.loop import LockstepLoop  # noqa: E402
 from soul_ao.nodes.graph import LOOP_NODES, LoopGraph, LoopMonitor  # noqa: E402
 from soul_ao.nodes.ros_env import unique_domain_id  # noqa: E402
 from soul_ao.system import SoulSystem  # noqa: E402
+from graph_support import calibration_cache  # noqa: E402
 
 SMALL = ("wfs.n_subapertures=20", "wfs.pupil_separation_subap=24", "wfs.detector_pixels=60",
          "modes.n_modes=150", "controller.n_controlled=120", "wfs.model=fast")
@@ -39,15 +40,8 @@ def domain() -> int:
 
 @pytest.fixture(scope="module")
 def cache_env(tmp_path_factory):
-    directory = tmp_path_factory.mktemp("realtime-calibration")
-    old = os.environ.get("SOUL_AO_CACHE")
-    os.environ["SOUL_AO_CACHE"] = str(directory)
-    SoulSystem.build(load_config(None, SMALL))
-    yield {"SOUL_AO_CACHE": str(directory)}
-    if old is None:
-        os.environ.pop("SOUL_AO_CACHE", None)
-    else:
-        os.environ["SOUL_AO_CACHE"] = old
+    with calibration_cache(tmp_path_factory.mktemp("realtime-calibration"), SMALL) as env:
+        yield env
 
 
 @pytest.fixture(scope="module")

@@ -34,6 +34,7 @@ Every node is a thin adapter over one stage of :mod:`soul_ao.stages`. This modul
 
 from __future__ import annotations
 
+import copy
 import json
 import signal
 import sys
@@ -252,8 +253,8 @@ class LoopNode(Node):
 
     # --- topics ----------------------------------------------------------------------------------
     def array_publisher(self, topic: str, depth: int = LOOP_HISTORY_DEPTH) -> Any:
-        qos = LOOP_QOS if depth == LOOP_HISTORY_DEPTH else QoSProfile(
-            history=LOOP_QOS.history, depth=depth, reliability=LOOP_QOS.reliability, durability=LOOP_QOS.durability)
+        qos = copy.copy(LOOP_QOS)
+        qos.depth = depth
         pub = self.create_publisher(Float32MultiArray, topic, qos)
         self._publishers_by_topic[topic] = pub
         return pub
