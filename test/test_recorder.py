@@ -188,3 +188,22 @@ def test_full_disk_stops_recorder_with_message(tmp_path: Path) -> None:
         _, err = rec.communicate(timeout=60)
     assert rec.returncode == 2
     assert f"cannot write to {bag / 'full_0.mcap'}: File too large" in err
+
+
+def test_recorder_serves_its_parameters_read_only(tmp_path: Path) -> None:
+    """The take loop also answers the parameter services: get gives the option in use, set is refused."""
+    from soul_ao.nodes.param_client import ParamClient
+
+    bag = tmp_path / "params"
+    domain = unique_domain_id(17)
+    with processes() as procs:
+        rec = start(recorder_cmd("-o", str(bag), "--qos-depth", "1234"), ros_env(domain))
+        procs.append(rec)
+        wait_line(rec, "recording to", 30)
+        with ParamClient("/recorder", domain_id=domain) as client:
+            assert client.get(["output", "qos_depth"]) == {"output": str(bag), "qos_depth": 1234}
+            [(name, accepted, reason)] = client.set({"qos_depth": 5}, check=False)      # the node answers
+        assert (name, accepted) == ("qos_depth", False) and "read-only" in reason.lower(), reason
+        rec.send_signal(signal.SIGINT)
+        rec.communicate(timeout=30)
+    assert rec.returncode == 0

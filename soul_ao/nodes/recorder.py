@@ -27,6 +27,8 @@ also a ROS parameter of the same name (``output``, ``include``, ``exclude``, ``m
   report is printed per topic: messages recorded and, for frame-convention topics, frames published
   (last - first + 1 of the frame index), missing and repeated frames. The report is also stored in
   ``metadata.yaml`` ``custom_data`` (key ``soul_ao.recorder.report``, YAML).
+- The node's parameter services are served by the same take loop (``soul-ao param get recorder
+  output`` answers); the recorder's parameters are read-only (they are read once, at start).
 - A path that cannot be created or written, or a write that fails (disk full), stops the recorder at
   once with exit code 2 and a message naming the file; what was written before stays readable
   (``soul-ao bag repair``).
@@ -305,8 +307,16 @@ class Recorder:
     def _make_wait_set(self) -> Any:
         from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 
-        ws = _rclpy.WaitSet(len(self.subscriptions), 0, 0, 0, 0, 0, self.node.context.handle)
+        ws = _rclpy.WaitSet(len(self.subscriptions), 0, 0, 0, len(list(self.node.services)), 0, self.node.context.handle)
         return ws
+
+    @staticmethod
+    def _serve(service: Any) -> None:
+        """Answer one waiting request of one of the node's services (its parameter services)."""
+        with service.handle:
+            request, header = service.handle.service_take_request(service.srv_type.Request)
+        if header is not None:
+            service.send_response(service.callback(request, service.srv_type.Response()), header)
 
     def _take(self, topic: str, sub: Any, taken: list[tuple[int, str, bytes, int, int]]) -> None:
         """Append every message waiting on ``sub`` to ``taken`` as (log ns, topic, data, publish ns, seq)."""
@@ -363,6 +373,10 @@ class Recorder:
             for topic, sub in self.subscriptions.items():
                 ws.add_subscription(sub.handle)
                 by_pointer[sub.handle.pointer] = (topic, sub)
+            services = {}
+            for service in self.node.services:
+                ws.add_service(service.handle)
+                services[service.handle.pointer] = service
             round_start = time.monotonic()
             with self.node.context.handle:
                 ws.wait(50_000_000)  # 50 ms: signals and discovery are served at least this often
@@ -371,6 +385,8 @@ class Recorder:
                 topic, sub = by_pointer[pointer]
                 self._take(topic, sub, taken)
             self._write(taken)
+            for pointer in ws.get_ready_entities("service"):
+                self._serve(services[pointer])
             rest = TAKE_PERIOD_S - (time.monotonic() - round_start)
             if rest > 0 and not self._stop:
                 time.sleep(rest)
@@ -441,9 +457,12 @@ _PARAMS: dict[str, Any] = {
 
 def options_from_node(node: Any) -> RecorderOptions:
     """Declare the recorder's parameters on ``node`` and read them into :class:`RecorderOptions`."""
+    from rcl_interfaces.msg import ParameterDescriptor
+
     values = {}
+    read_only = ParameterDescriptor(read_only=True)     # read once at start: a change would do nothing
     for name, default in _PARAMS.items():
-        values[name] = node.declare_parameter(name, default).value
+        values[name] = node.declare_parameter(name, default, read_only).value
     opts = RecorderOptions(**values)
     if opts.compression not in ("none", "zstd"):
         raise BagError(f"parameter compression must be 'none' or 'zstd', got {opts.compression!r}")
