@@ -52,11 +52,13 @@ def in_process_fps(cache_env) -> float:
 
 
 def run(cache_env, n_frames: int, *, pacing: str, overrides=(), timeout_s: float = 120.0, from_frame_0: bool = False,
-        **kw) -> dict:
+        settle_frames: int = 0, **kw) -> dict:
     """Run the graph for ``n_frames`` frames; the strehl telemetry per frame, events and diagnostics.
 
     With ``from_frame_0`` the loop waits for the monitor (it reads a turbulence topic) before its
-    first frame, so the monitor sees every frame.
+    first frame, so the monitor sees every frame. ``settle_frames``: the diagnostics seen once the
+    monitor has that many frames are kept too (``diagnostics_settled``), so that counters can be
+    taken without the start-up (first BLAS calls, page faults, discovery).
     """
     d = domain()
     topics = ("strehl", "turbulence_modes") if from_frame_0 else ("strehl",)
@@ -64,28 +66,38 @@ def run(cache_env, n_frames: int, *, pacing: str, overrides=(), timeout_s: float
         with LoopGraph(overrides=[*SMALL, *overrides], pacing=pacing, namespace=NAMESPACE, domain_id=d,
                        max_frames=n_frames,
                        env=cache_env, observers=int(from_frame_0), **kw) as graph:
+            settled: dict = {}
+            if settle_frames:
+                monitor.wait_for("strehl", settle_frames, timeout_s)
+                time.sleep(1.1)                               # the nodes' next diagnostics (1 Hz)
+                settled = {k: dict(v) for k, v in monitor.diagnostics.items()}
             graph.wait(timeout_s, LOOP_NODES)
             time.sleep(1.5)                                   # the last diagnostics and telemetry
             logs = {n.name: graph.log(n.name)[-2000:] for n in graph.nodes}
         frames = sorted(monitor.values["strehl"])
         return {"frames": frames, "strehl": monitor.array("strehl", frames) if frames else np.zeros((0, 2)),
-                "events": list(monitor.events), "diagnostics": dict(monitor.diagnostics), "logs": logs}
+                "events": list(monitor.events), "diagnostics": dict(monitor.diagnostics),
+                "diagnostics_settled": settled, "logs": logs}
 
 
-def counters(result: dict) -> tuple[int, int]:
-    diags = result["diagnostics"].values()
-    return sum(d.get("missed", 0) for d in diags), sum(d.get("late", 0) for d in diags)
+def counters(result: dict, since: dict | None = None) -> tuple[int, int]:
+    """Missed and late frames over all nodes (since the ``since`` diagnostics, when given)."""
+    since = since or {}
+    diags = result["diagnostics"]
+    return tuple(sum(d.get(key, 0) - since.get(node, {}).get(key, 0) for node, d in diags.items())
+                 for key in ("missed", "late"))
 
 
 def test_realtime_inside_capacity_stays_closed_with_the_lockstep_sr(cache_env, in_process_fps):
     rate = min(0.25 * in_process_fps, 200.0)
-    n_frames = int(3 * rate)
-    realtime = run(cache_env, n_frames, pacing="realtime", overrides=[f"loop.frame_rate_hz={rate:.1f}"])
+    n_frames = int(6 * rate)
+    realtime = run(cache_env, n_frames, pacing="realtime", overrides=[f"loop.frame_rate_hz={rate:.1f}"],
+                   settle_frames=int(rate))
     lockstep = run(cache_env, n_frames, pacing="lockstep", overrides=[f"loop.frame_rate_hz={rate:.1f}"])
     assert not [e for e in realtime["events"] if e["event"] == "loop_opened"], realtime["events"]
-    missed, late = counters(realtime)
+    missed, late = counters(realtime, since=realtime["diagnostics_settled"])    # after the first ~2 s
     assert len(realtime["diagnostics"]) == 4, realtime["diagnostics"]
-    assert missed + late <= 0.02 * n_frames, (rate, missed, late, realtime["diagnostics"])
+    assert missed + late <= 0.02 * n_frames, (rate, missed, late, realtime["diagnostics"], counters(realtime))
     common = sorted(set(realtime["frames"]) & set(lockstep["frames"]) & set(range(n_frames // 3, n_frames)))
     assert len(common) >= n_frames // 2, (len(realtime["frames"]), len(lockstep["frames"]))
     sr = {name: np.mean([r["strehl"][r["frames"].index(k), 0] for k in common])

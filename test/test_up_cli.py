@@ -86,7 +86,8 @@ def test_param_through_up_names_unknown_and_mistyped_parameters_and_up_prints_ea
     try:
         header = read_until(up.stdout, r"^frame\s+\d+\s+\d+ frames/s", 90)
         assert header[0].startswith("soul-ao up: profile commissioning (gain 0.4, 120 modes controlled of 150)")
-        assert any("/soul/controller: started" in line for line in header)
+        if not any("/soul/controller: started" in line for line in header):    # events and status race
+            header += read_until(up.stdout, r"/soul/controller: started", 10)
         # unknown parameter: named, the node's parameters listed, exit 2 (get and set)
         for args in (("get", "controller", "nosuch"), ("set", "controller", "nosuch", "1"),
                      ("--direct", "get", "controller", "nosuch")):

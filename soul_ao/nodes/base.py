@@ -35,6 +35,7 @@ Every node is a thin adapter over one stage of :mod:`soul_ao.stages`. This modul
 from __future__ import annotations
 
 import copy
+import faulthandler
 import json
 import signal
 import sys
@@ -84,6 +85,8 @@ DEFAULT_NAMESPACE = "/soul"
 DIAGNOSTICS_PERIOD_S = 1.0
 #: Seconds a node keeps its writers after max_frames, for readers that matched late.
 FINISH_LINGER_S = 1.0
+#: Seconds a node may take to leave once it stops spinning (linger, acknowledgements, teardown).
+EXIT_WATCHDOG_S = 30.0
 
 
 def event_message(payload: dict[str, Any]) -> String:
@@ -497,6 +500,9 @@ def run_nodes(node_classes: Sequence[type[LoopNode]], args: Sequence[str] | None
         while not stop_signal and (waiting := [n for n in nodes if not n.finished.done()]):
             # (with a timeout: without one, Kilted's EventsExecutor busy-waits)
             executor.spin_until_future_complete(waiting[0].finished, timeout_sec=0.2)
+        # Leaving is bounded: should the middleware's teardown hang (seen once in a loaded test run,
+        # cause unknown), a C-level watchdog prints every thread's traceback and ends the process.
+        faulthandler.dump_traceback_later(EXIT_WATCHDOG_S, exit=True)
         if not stop_signal:
             # Stay a moment after the last frame: an observer whose reader matched these nodes'
             # writers late (discovery is asynchronous) still gets the history (transient-local).
@@ -516,6 +522,7 @@ def run_nodes(node_classes: Sequence[type[LoopNode]], args: Sequence[str] | None
         for node in nodes:
             node.destroy_node()
         rclpy.try_shutdown()
+        faulthandler.cancel_dump_traceback_later()
     return code
 
 
