@@ -279,3 +279,50 @@ def test_bag_codec_writes_the_same_bytes():
         assert bag_cdr.encode_frame(77, array, list(labels)) == encode_cdr(77, array, labels)
         decoded = bag_cdr.decode_frame(encode_cdr(77, array, labels))
         assert (decoded.frame, tuple(decoded.labels)) == (77, labels)
+
+
+# --- telemetry batches: dim[0] = (frame=<first>, n frames) ----------------------------------------
+@needs_ros
+def test_batch_is_a_standard_n_by_shape_array_and_reads_back_frame_by_frame():
+    from soul_ao.frame_messages import decode_frames, parse_frames
+
+    batch = _values((5, 3, 4)).astype(np.float32)   # 5 frames of a 3x4 array
+    msg = make_array_message(5, batch, ("samples", "columns"), batch=True)
+    dims = [(d.label, d.size, d.stride) for d in msg.layout.dim]
+    assert dims == [("frame=5", 5, 60), ("samples", 3, 12), ("columns", 4, 4)]     # ROS strides of (5, 3, 4)
+    first, values = parse_frames(msg, expected_shape=(3, 4))
+    assert first == 5 and values.shape == (5, 3, 4) and np.array_equal(values, batch)
+    raw = encode_cdr(5, batch, ("samples", "columns"), batch=True)
+    assert raw == serialization.serialize_message(msg)          # 8-byte labels, no padding: byte-identical
+    first, values, labels = decode_frames(raw, expected_shape=(3, 4))
+    assert (first, labels) == (5, ("samples", "columns")) and np.array_equal(values, batch)
+    # one-frame readers refuse a batch, naming it; a batch of one is a plain one-frame message
+    with pytest.raises(ShapeError, match="a batch of 5 frames where one frame was expected"):
+        parse_array_message(msg)
+    with pytest.raises(ShapeError, match="a batch of 5 frames"):
+        decode_cdr(raw)
+    assert encode_cdr(5, batch[:1], ("samples", "columns"), batch=True) == encode_cdr(5, batch[0], ("samples", "columns"))
+
+
+def test_batch_layouts_that_break_the_convention_are_refused():
+    from soul_ao.frame_messages import decode_frames
+
+    with pytest.raises(ShapeError, match="at least one frame"):
+        encode_cdr(0, np.zeros((0, 3), np.float32), ("values",), batch=True)
+    raw = bytearray(encode_cdr(7, np.zeros((2, 3), np.float32), ("values",), batch=True))
+    size_at = 12 + len(b"frame=7\x00")                # the frame dimension's size, after its label
+    raw[size_at:size_at + 4] = struct.pack("<I", 3)   # claims 3 frames of 3 values: 9, data has 6
+    with pytest.raises(ShapeError, match="holds 9 values but data has 6"):
+        decode_frames(bytes(raw))
+
+
+def test_tracker_follows_a_decimated_topic_in_its_steps():
+    tracker = FrameTracker("/soul/mirror_opd", infer_step=True)
+    for frame in (0, 10, 20, 40, 50):                 # published every 10 frames; 30 lost
+        tracker.observe(frame)
+    assert (tracker.step, tracker.missing, tracker.missing_frames()) == (10, 1, [30])
+    assert tracker.observe(30).value == "late" and tracker.missing == 0
+    plain = FrameTracker("/soul/slopes")              # without inference every frame is expected
+    for frame in (0, 10):
+        plain.observe(frame)
+    assert plain.missing == 9
