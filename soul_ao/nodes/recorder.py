@@ -9,20 +9,23 @@ also a ROS parameter of the same name (``output``, ``include``, ``exclude``, ``m
 - Topics are discovered every ``discovery_period`` s (0.5 s), every 20 ms during the first
   ``STARTUP_DISCOVERY_S`` s: topics that appear later are recorded too, and the topics of nodes that
   come up just after the recorder are subscribed while their writers' history (transient-local)
-  still holds the loop's first frames. ``/rosout`` and ``/parameter_events`` are always recorded (unless ``--exclude`` names them);
+  still holds the loop's first frames. ``/rosout`` and ``/parameter_events`` are always recorded
+  (unless ``--exclude`` names them);
   other topics pass the ``include``/``exclude`` regular expressions (``re.search`` on the full name);
   hidden topics (a name part starting with ``_``) are skipped.
 - Subscriptions are raw: the CDR bytes received are written as they are, never re-encoded. log
   time is the DDS receive time, publish time the source timestamp (rmw message info). The recorder
   takes messages in its own wait-set loop, draining every ready subscription per wake-up (one
-  wake-up of the DDS stack for all of them), at most once every 5 ms: rclpy's EventsExecutor cannot deliver message info in
-  Kilted, and the SingleThreadedExecutor is too slow. What one wake-up took is written in receive
-  order (log time), so a tool that streams the file in order never sees time run backwards.
+  wake-up of the DDS stack for all of them), at most once every 5 ms: rclpy's EventsExecutor cannot
+  deliver message info in Kilted, and the SingleThreadedExecutor is too slow. What one wake-up took
+  is written in receive order (log time), so a tool that streams the file in order never sees time
+  run backwards.
 - QoS: keep-last ``qos_depth`` (default 10,000, 10 s at 1 kHz), reliable unless every publisher is
   best-effort, transient-local when every publisher is (so a late recorder still gets the loop
   topics' last frames). The publishers' offered QoS are stored in the channel metadata.
 - Types: any type whose definition is in the installed ROS ``.msg`` files (``msg_defs/`` without
-  ROS) or in rosbags' Kilted typestore and whose Python message class imports; any other type is skipped with a warning naming topic and type.
+  ROS) or in rosbags' Kilted typestore and whose Python message class imports; any other type is
+  skipped with a warning naming topic and type.
 - At stop (SIGINT, SIGTERM, ``stop_after``) the bag is finished (summary, ``metadata.yaml``) and a
   report is printed per topic: messages recorded and, for frame-convention topics, frames published
   (last - first + 1 of the frame index), missing and repeated frames. The report is also stored in
@@ -211,7 +214,8 @@ def type_support(type_name: str) -> tuple[type, str, str | None]:
         text, _ = store.generate_msgdef(type_name, ros_version=2)
         digest = store.hash_rihs01(type_name)
     except Exception as err:  # rosbags raises its own errors for unknown types
-        raise BagError(f"type {type_name}: no .msg definition installed nor in msg_defs/, nor in rosbags' typestore ({err})") from err
+        raise BagError(f"type {type_name}: no .msg definition installed nor in msg_defs/, "
+                       f"nor in rosbags' typestore ({err})") from err
     return cls, text, digest
 
 
@@ -307,7 +311,8 @@ class Recorder:
     def _make_wait_set(self) -> Any:
         from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 
-        ws = _rclpy.WaitSet(len(self.subscriptions), 0, 0, 0, len(list(self.node.services)), 0, self.node.context.handle)
+        n_services = len(list(self.node.services))
+        ws = _rclpy.WaitSet(len(self.subscriptions), 0, 0, 0, n_services, 0, self.node.context.handle)
         return ws
 
     @staticmethod
