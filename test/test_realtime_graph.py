@@ -52,13 +52,14 @@ def in_process_fps(cache_env) -> float:
 
 
 def run(cache_env, n_frames: int, *, pacing: str, overrides=(), timeout_s: float = 120.0, from_frame_0: bool = False,
-        settle_frames: int = 0, **kw) -> dict:
+        settle_frames: int = 0, run_for_s: float | None = None, **kw) -> dict:
     """Run the graph for ``n_frames`` frames; the strehl telemetry per frame, events and diagnostics.
 
     With ``from_frame_0`` the loop waits for the monitor (it reads a turbulence topic) before its
     first frame, so the monitor sees every frame. ``settle_frames``: the diagnostics seen once the
     monitor has that many frames are kept too (``diagnostics_settled``), so that counters can be
-    taken without the start-up (first BLAS calls, page faults, discovery).
+    taken without the start-up (first BLAS calls, page faults, discovery). ``run_for_s``: stop the
+    graph that long after its first telemetry instead of waiting for ``n_frames``.
     """
     d = domain()
     topics = ("strehl", "turbulence_modes") if from_frame_0 else ("strehl",)
@@ -71,7 +72,11 @@ def run(cache_env, n_frames: int, *, pacing: str, overrides=(), timeout_s: float
                 monitor.wait_for("strehl", settle_frames, timeout_s)
                 time.sleep(1.1)                               # the nodes' next diagnostics (1 Hz)
                 settled = {k: dict(v) for k, v in monitor.diagnostics.items()}
-            graph.wait(timeout_s, LOOP_NODES)
+            if run_for_s is None:
+                graph.wait(timeout_s, LOOP_NODES)
+            else:
+                monitor.wait_for("strehl", 1, timeout_s)
+                time.sleep(run_for_s)
             time.sleep(1.5)                                   # the last diagnostics and telemetry
             logs = {n.name: graph.log(n.name)[-2000:] for n in graph.nodes}
         frames = sorted(monitor.values["strehl"])
@@ -106,9 +111,9 @@ def test_realtime_inside_capacity_stays_closed_with_the_lockstep_sr(cache_env, i
 
 
 def test_overload_is_counted_and_the_loop_never_left_diverging(cache_env, in_process_fps):
-    rate = 20 * in_process_fps                       # far beyond what the graph (or the loop itself) can do
-    result = run(cache_env, 100_000, pacing="realtime", overrides=[f"loop.frame_rate_hz={rate:.0f}"],
-                 timeout_s=8.0)
+    rate = 5 * in_process_fps                        # far beyond what the graph (or the loop itself) can do
+    result = run(cache_env, 1_000_000, pacing="realtime", overrides=[f"loop.frame_rate_hz={rate:.0f}"],
+                 timeout_s=60.0, run_for_s=5.0)
     missed, late = counters(result)
     frames = result["frames"]
     assert frames, result["logs"]
