@@ -57,8 +57,8 @@ def run_graph(cache_env, n_frames: int = N_FRAMES, **kw):
             codes = graph.poll()
             logs = {n.name: graph.log(n.name) for n in graph.nodes}
         assert finished and all(rc == 0 for _, rc in codes), (codes, logs)
-        assert monitor.wait_for("strehl", n_frames, 10)
-        time.sleep(0.2)
+        for topic in TOPICS:        # each topic is taken on its own: wait for every one
+            assert monitor.wait_for(topic, n_frames + (2 if topic == "actuator_positions" else 0), 10), topic
         out = {t: monitor.array(t, sorted(monitor.values[t])) for t in TOPICS}
         out["_frames"] = {t: sorted(monitor.values[t]) for t in TOPICS}
         out["_events"] = list(monitor.events)
@@ -150,7 +150,9 @@ def test_live_parameters_take_effect_at_a_logged_frame_and_bad_ones_are_refused(
         [event] = [e for e in monitor.events if e["event"] == "parameters"]
         assert event["changes"] == {"loop_closed": False} and event["node"] == "/soul/controller"
         k = event["frame"]
-        assert monitor.wait_for("residual_modes", k + 30, 30)
+        # (the monitor takes each topic on its own: telemetry batches can overtake the per-frame topics)
+        for topic in ("residual_modes", "turbulence_modes", "actuator_positions"):
+            assert monitor.wait_for(topic, k + 32, 30), topic
         frames_after = list(range(k + 2, k + 30))
         np.testing.assert_array_equal(monitor.array("residual_modes", frames_after),
                                       monitor.array("turbulence_modes", frames_after))
