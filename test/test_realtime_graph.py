@@ -1,7 +1,8 @@
 """Real time and telemetry batches with real processes (small system, fast WFS model).
 
 - Inside capacity (a rate well below what this machine's in-process loop does, measured first), the
-  real-time graph keeps the loop closed, counts its misses, and gives the lock-step run's SR.
+  real-time graph under SCHED_FIFO keeps the loop closed beside two CPU-bound processes, holds its
+  deadlines, and gives the lock-step run's SR.
 - Far above capacity, the overload is visible in the nodes' ``missed``/``late`` counters and the
   loop is never left diverging: either it stays bounded or the RTC's guard opens it, with an event.
 - A bag whose telemetry came in batches analyses to the same per-mode variances, PSDs, forces and
@@ -10,7 +11,10 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
+import subprocess
+import sys
 import time
 
 import numpy as np
@@ -22,6 +26,7 @@ from soul_ao.bag.analysis import TopicNames, summarize_bag  # noqa: E402
 from soul_ao.bag.reader import open_bag  # noqa: E402
 from soul_ao.config import load_config  # noqa: E402
 from soul_ao.loop import LockstepLoop  # noqa: E402
+from soul_ao.nodes import scheduling  # noqa: E402
 from soul_ao.nodes.graph import LOOP_NODES, LoopGraph, LoopMonitor  # noqa: E402
 from soul_ao.system import SoulSystem  # noqa: E402
 from graph_support import calibration_fixture, domain  # noqa: E402
@@ -84,19 +89,38 @@ def counters(result: dict, since: dict | None = None) -> tuple[int, int]:
                  for key in ("missed", "late"))
 
 
+@contextlib.contextmanager
+def busy_processes(n: int):
+    """``n`` CPU-bound processes beside the graph (what a shared machine does to it), killed after."""
+    hogs = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(n)]
+    try:
+        yield
+    finally:
+        for hog in hogs:
+            hog.kill()
+            hog.wait(10)
+
+
 def test_realtime_inside_capacity_stays_closed_with_the_lockstep_sr(cache_env, in_process_fps):
+    """Under SCHED_FIFO (where permitted) with two CPU-bound processes beside it, the real-time graph
+    holds its deadlines: measured 0 missed + 0 late of 6000 frames at 250 Hz on the project's 2-core
+    VM, against 325 at normal priority. Without the permission the run is at normal priority on
+    whatever the machine does: it holds real time only as far as the machine is idle."""
     rate = min(0.25 * in_process_fps, 200.0)
     n_frames = int(6 * rate)
-    realtime = run(cache_env, n_frames, pacing="realtime", overrides=[f"loop.frame_rate_hz={rate:.1f}"],
-                   settle_frames=int(rate))
+    permitted = scheduling.realtime_refusal(20) is None
+    with busy_processes(2 if permitted else 0):
+        realtime = run(cache_env, n_frames, pacing="realtime", overrides=[f"loop.frame_rate_hz={rate:.1f}"],
+                       settle_frames=int(rate), rt_priority=20 if permitted else 0)
     lockstep = run(cache_env, n_frames, pacing="lockstep", overrides=[f"loop.frame_rate_hz={rate:.1f}"])
     assert not [e for e in realtime["events"] if e["event"] == "loop_opened"], realtime["events"]
     missed, late = counters(realtime, since=realtime["diagnostics_settled"])    # after the first ~2 s
     assert len(realtime["diagnostics"]) == 4, realtime["diagnostics"]
-    # At a quarter of the in-process capacity the loop holds real time, but a shared machine stalls it
-    # now and then: a clean-clone run beside two other test runs had 36 of 1200 frames late after
-    # settling (3 %). A loop that does not hold real time misses or is late on most frames.
-    assert missed + late <= 0.10 * n_frames, (rate, missed, late, realtime["diagnostics"], counters(realtime))
+    if permitted:
+        assert all(d["scheduling"]["policy"] == "fifo" for d in realtime["diagnostics"].values())
+    # Normal priority: a clean-clone run beside two other test runs had 36 of 1200 frames late (3 %).
+    assert missed + late <= (0.01 if permitted else 0.10) * n_frames, \
+        (rate, missed, late, realtime["diagnostics"], counters(realtime))
     common = sorted(set(realtime["frames"]) & set(lockstep["frames"]) & set(range(n_frames // 3, n_frames)))
     assert len(common) >= n_frames // 2, (len(realtime["frames"]), len(lockstep["frames"]))
     sr = {name: np.mean([r["strehl"][r["frames"].index(k), 0] for k in common])

@@ -139,7 +139,7 @@ def test_param_through_up_names_unknown_and_mistyped_parameters_and_up_prints_ea
         out, err = interrupt(up, 60)
     assert up.returncode == 0, err
     assert re.search(r"^stopped by SIGINT: \d+ frames in [0-9.]+ s since start", out, re.M), out
-    assert re.search(r"^  missed \d+, late \d+ frames \(lockstep\)", out, re.M), out
+    assert re.search(r"^  missed \d+, late \d+, behind \d+ frames \(paced\)", out, re.M), out
     assert re.search(r"^  events: parameters x1, started x4$", out, re.M), out
     assert err.count("waiting for the first frame") <= 1
     pids = [int(p) for p in re.findall(r"\(pid (\d+)\)", err)]

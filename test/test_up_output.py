@@ -65,7 +65,7 @@ def test_overload_is_said_in_words_with_the_rate_reached_and_what_to_do():
     assert "/soul/asm missed or was late on 200 of the 1000 frames due (20.0 %)" in note
     assert "Over all nodes: missed 200 = frames that never ran before their deadline" in note
     assert "late 30 = the WFS measured against a mirror shape older than due" in note
-    assert "--set loop.frame_rate_hz=640" in note and "--pacing lockstep" in note
+    assert "--set loop.frame_rate_hz=640" in note and "--rt-priority 20" in note and "--pacing paced" in note
 
 
 def test_warning_repeats_while_it_lasts_and_recovery_is_said():
@@ -185,3 +185,27 @@ def test_the_rate_reached_is_the_nodes_own_figure_when_they_report_it():
     assert not any(said)
     j = watch.judge(5.0)
     assert j["rate_hz"] == pytest.approx(249.5) and j["slowest"] == "/soul/asm"
+
+
+def test_counters_that_keep_climbing_below_the_threshold_are_said_every_repeat():
+    """Two nodes that each lose a frame every 5 s: no node's window is overloaded (0.08 %), but over
+    all nodes 0.16 % of the frames are lost, and a user watching the counters climb is told."""
+    watch = RealTimeWatch(250.0)
+    notes = [n for i in range(32) for n in [watch.update(
+        {"/soul/wfs_camera": {"frames": 250 * i, "missed": 0, "late": i // 5, "rate_hz": 250.0},
+         "/soul/controller": {"frames": 250 * i, "missed": (i + 2) // 5, "late": 0, "rate_hz": 250.0}}, float(i))] if n]
+    assert len(notes) == 2 and all(n.startswith("real time slipped: 4 frames missed, late or behind (all nodes)")
+                                   for n in notes), notes
+    assert not watch.overloaded
+
+
+def test_paced_overload_says_the_loop_slowed_down_and_the_frames_are_the_same():
+    watch = RealTimeWatch(500.0, pacing="paced")
+    notes = [n for i in range(6) for n in [watch.update(
+        {"/soul/turbulence_source": {"frames": 300 * i, "missed": 0, "late": 0, "behind": 290 * i}}, float(i))] if n]
+    assert len(notes) == 1 and notes[0].startswith("RATE NOT HELD: over the last")
+    assert "ran 300 frames/s of the 500 asked (x0.60" in notes[0] and "the frames are the same" in notes[0]
+    # paced and at its rate, a few frames released late (a stall) is no overload
+    held = RealTimeWatch(500.0, pacing="paced")
+    assert not any(held.update({"/soul/turbulence_source": {"frames": 500 * i, "missed": 0, "late": 0, "behind": i}},
+                               float(i)) for i in range(6))

@@ -30,7 +30,8 @@ from typing import Any, Iterator, Mapping, Sequence, TextIO
 import numpy as np
 
 from soul_ao.commands.common import add_config_arguments, config_from_args
-from soul_ao.nodes import exit_codes
+from soul_ao.nodes import exit_codes, scheduling
+from soul_ao.nodes.pacing import DEFAULT_PACING, PACING_MODES
 
 HELP = "run the loop as ROS 2 nodes (one process each, or composed) and show its state; Ctrl-C stops all"
 
@@ -41,10 +42,24 @@ counters in the status line and the warnings (summed over the nodes):
   late    frames where the WFS measured against a mirror shape older than due (the ASM's
           positions of frame k - delay had not arrived yet)
 real time is "not held" when a node's missed + late exceed 0.1 % of the frames due (and 1 frame) over
-the last 5 s, or the slowest node runs below 95 % of the rate asked (--pacing realtime): lower
-loop.frame_rate_hz (--set loop.frame_rate_hz=...) or use --pacing lockstep (deterministic, as fast
-as the machine allows).
+the last 5 s, or the slowest node runs below 95 % of the rate asked (--pacing paced or realtime): lower
+loop.frame_rate_hz (--set loop.frame_rate_hz=...), give the loop the machine (--rt-priority), or use
+--pacing paced (deterministic: it slows down, the physics never changes).
+  behind  (paced) frames released more than a frame period after their time: the loop ran slower
+          than asked, with the same frames
+pacing (default paced):
+  lockstep  every node waits for its inputs, as fast as the machine allows; bit-identical to `soul-ao sim`
+  paced     lock-step, frame k released no earlier than k periods after the first: the loop at its rate
+            whenever the machine can, the same bits always
+  realtime  a timer at the rate, as SOUL's RTC: what comes too late is missed; runs SCHED_FIFO
+            (--rt-priority 20) by default
 """
+
+#: SCHED_FIFO priority of the loop under --pacing realtime when --rt-priority is not given (the
+#: physics depends on every deadline: a real RTC's loop threads run real-time). Lock-step pacings
+#: default to normal scheduling: their physics never depends on the machine, and at real-time
+#: priority a lock-step loop running flat out would leave the machine only the kernel's 5 %.
+REALTIME_DEFAULT_PRIORITY = 20
 
 #: --compose: how the loop nodes share processes (ROS 2 composition, see soul_ao.nodes.composed).
 COMPOSITIONS: dict[str, Any] = {"none": False, "two": [("turbulence_source", "wfs_camera"), ("controller", "asm")],
@@ -67,8 +82,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.epilog = COUNTERS_HELP
     add_config_arguments(parser)
     parser.add_argument("--frames", type=int, default=0, help="stop after N frames (default: run until Ctrl-C)")
-    parser.add_argument("--pacing", choices=("lockstep", "realtime"), default="lockstep",
-                        help="lockstep (deterministic, as fast as it can) or realtime (timer at loop.frame_rate_hz)")
+    parser.add_argument("--pacing", choices=PACING_MODES, default=DEFAULT_PACING,
+                        help="paced (default: lock-step at the rate, deterministic), lockstep (as fast as it can) "
+                             "or realtime (timer at loop.frame_rate_hz; late frames are missed)")
+    parser.add_argument("--rt-priority", type=int, default=None, metavar="P",
+                        help="SCHED_FIFO priority 1-99 of the loop nodes (recorder 5 below, live view normal); "
+                             f"0: normal scheduling (default: {REALTIME_DEFAULT_PRIORITY} with --pacing realtime, else 0)")
+    parser.add_argument("--cpu", action="append", default=[], metavar="PROCESS=CPUS",
+                        help="pin a process (a loop node, a composed group's node, recorder) to CPUs, e.g. "
+                             "--cpu controller=1 --cpu wfs_camera=0 (repeatable)")
     parser.add_argument("--namespace", default="/soul", help="ROS namespace (default /soul)")
     parser.add_argument("--domain-id", type=int, default=None, help="ROS_DOMAIN_ID (default: the environment's)")
     parser.add_argument("--record", action="store_true", help="also start the recorder node")
@@ -98,6 +120,7 @@ def header(config: Any, args: argparse.Namespace) -> str:
             f"frames, WFS {c.wfs.model} {c.wfs.n_subapertures}x{c.wfs.n_subapertures}, band {c.science.band}, "
             f"seeing {c.atmosphere.seeing_arcsec:g}\", R = {c.guide_star.magnitude_r:g} mag; "
             f"pacing {args.pacing}, namespace {args.namespace}"
+            + (f", SCHED_FIFO {args.rt_priority}" if getattr(args, "rt_priority", 0) else "")
             + ("" if args.domain_id is None else f", ROS domain {args.domain_id}")
             + (", recording" if args.record else "")
             + (", live view" if getattr(args, "view", False) else ""))
@@ -164,12 +187,15 @@ class RealTimeWatch:
 
     def __init__(self, rate_asked_hz: float, *, window_s: float = OVERLOAD_WINDOW_S,
                  fraction: float = OVERLOAD_FRACTION, repeat_s: float = OVERLOAD_REPEAT_S,
-                 min_count: int = OVERLOAD_MIN_COUNT, check_rate: bool = True) -> None:
+                 min_count: int = OVERLOAD_MIN_COUNT, check_rate: bool = True, pacing: str = "realtime") -> None:
         self.rate_asked_hz, self.window_s, self.fraction, self.repeat_s = rate_asked_hz, window_s, fraction, repeat_s
-        self.min_count, self.check_rate = min_count, check_rate
+        self.min_count, self.check_rate, self.pacing = min_count, check_rate, pacing
         self.samples: deque[tuple[float, dict[str, dict[str, Any]]]] = deque()
         self.overloaded = False
         self._last_warning = -float("inf")
+        #: missed + late + behind over all nodes when a note last said them, and when
+        self._said_bad: int | None = None
+        self._said_at = -float("inf")
         self._previous: dict[str, dict[str, Any]] | None = None
 
     def judge(self, now: float) -> dict[str, Any] | None:
@@ -191,7 +217,7 @@ class RealTimeWatch:
 
         dt = t_new - t_old
         frames = {n: delta("frames", n) for n in nodes}
-        bad = {n: delta("missed", n) + delta("late", n) for n in nodes}
+        bad = {n: delta("missed", n) + delta("late", n) + delta("behind", n) for n in nodes}
         slowest = min(frames, key=frames.get)
         worst = max(bad, key=bad.get)
         due = max(int(round(self.rate_asked_hz * dt)), max(frames.values()), 1)
@@ -207,7 +233,8 @@ class RealTimeWatch:
             slowest = min((n for n in nodes if new[n].get("rate_hz")), key=lambda n: float(new[n]["rate_hz"]),
                           default=slowest)
         return {"seconds": dt, "frames": due, "missed": sum(delta("missed", n) for n in nodes),
-                "late": sum(delta("late", n) for n in nodes), "rate_hz": rate, "slowest": slowest,
+                "late": sum(delta("late", n) for n in nodes), "behind": sum(delta("behind", n) for n in nodes),
+                "rate_hz": rate, "slowest": slowest,
                 "worst": worst, "worst_bad": bad[worst], "fraction": bad[worst] / due}
 
     def update(self, diagnostics: Mapping[str, Mapping[str, Any]], now: float) -> str | None:
@@ -222,27 +249,50 @@ class RealTimeWatch:
         j = self.judge(now)
         if j is None:
             return None
-        bad = j["worst_bad"] > max(self.fraction * j["frames"], self.min_count - 1) or \
-            (self.check_rate and j["rate_hz"] < RATE_HELD_FRACTION * self.rate_asked_hz)
+        slow = self.check_rate and j["rate_hz"] < RATE_HELD_FRACTION * self.rate_asked_hz
+        # paced: a frame released late is a stall, not a change of the physics; the rate is what counts
+        bad = slow if self.pacing == "paced" else \
+            slow or j["worst_bad"] > max(self.fraction * j["frames"], self.min_count - 1)
+        total = sum(int(d.get(k) or 0) for d in diagnostics.values() for k in ("missed", "late", "behind"))
+        if self._said_bad is None:
+            self._said_bad, self._said_at = total, now
         if bad and (not self.overloaded or now - self._last_warning >= self.repeat_s):
             self.overloaded, self._last_warning = True, now
+            self._said_bad, self._said_at = total, now
             return self.warning(j)
+        climbed, elapsed = total - self._said_bad, now - self._said_at
+        if not bad and not self.overloaded and elapsed >= self.repeat_s \
+                and climbed >= max(self.min_count, self.fraction * self.rate_asked_hz * elapsed):
+            # no node's window was overloaded, but over all nodes the counters climb: say it (every repeat_s at most)
+            note = (f"real time slipped: {climbed} frames missed, late or behind (all nodes) over the last "
+                    f"{elapsed:.0f} s ({total} since the start), above {100 * self.fraction:g} % of the frames though "
+                    f"no node lost that many in any {self.window_s:g} s")
+            self._said_bad, self._said_at = total, now
+            return note
         if not bad and self.overloaded:
             self.overloaded = False
+            self._said_bad, self._said_at = total, now
             return (f"real time held again: {j['rate_hz']:.0f} frames/s of the {self.rate_asked_hz:g} asked, "
                     f"no missed or late frame over the last {j['seconds']:.0f} s")
         return None
 
     def warning(self, j: Mapping[str, Any]) -> str:
         suggestion = max(1, int(j["rate_hz"] * 0.8 // 10 * 10) or int(j["rate_hz"] * 0.8))
+        if self.pacing == "paced":
+            return (f"RATE NOT HELD: over the last {j['seconds']:.0f} s the loop ran {j['rate_hz']:.0f} frames/s of the "
+                    f"{self.rate_asked_hz:g} asked (x{j['rate_hz'] / self.rate_asked_hz:.2f}; the slowest node, "
+                    f"{j['slowest']}, processed that many); {j['behind']} frames were released more than a period "
+                    f"after their time. Paced: the loop slows down, the frames are the same. This machine's lock-step "
+                    f"capacity is below the rate: lower it (--set loop.frame_rate_hz={suggestion}), compose the "
+                    f"loop (--compose two) or give it the machine (--rt-priority 20).")
         return (f"REAL TIME NOT HELD: over the last {j['seconds']:.0f} s the loop ran {j['rate_hz']:.0f} frames/s of "
                 f"the {self.rate_asked_hz:g} asked (x{j['rate_hz'] / self.rate_asked_hz:.2f}; the slowest node, "
                 f"{j['slowest']}, processed that many); {j['worst']} missed or was late on {j['worst_bad']} of the "
                 f"{j['frames']} frames due ({100 * j['fraction']:.1f} %). Over all nodes: missed {j['missed']} = "
                 f"frames that never ran before their deadline, late {j['late']} = the WFS measured against a mirror "
                 f"shape older than due. The loop is not running as SOUL would at this rate. Lower the rate "
-                f"(--set loop.frame_rate_hz={suggestion}) or use --pacing lockstep (deterministic, as fast as "
-                f"this machine allows).")
+                f"(--set loop.frame_rate_hz={suggestion}), give the loop the machine (--rt-priority 20) or use "
+                f"--pacing paced (deterministic: it slows down, the physics does not change).")
 
 
 class WaitingLine:
@@ -359,7 +409,9 @@ def summary_lines(*, how: str, frames: int | None, seconds: float, rate_asked_hz
     late = sum(int(d.get("late") or 0) for d in diagnostics.values())
     refused = sum(int(d.get("refused") or 0) for d in diagnostics.values())
     errors = sum(int(d.get("publish_errors") or 0) for d in diagnostics.values())
-    lines.append(f"  missed {missed}, late {late} frames ({pacing}); refused messages {refused}, publish errors {errors}")
+    behind = sum(int(d.get("behind") or 0) for d in diagnostics.values())
+    lines.append(f"  missed {missed}, late {late}{f', behind {behind}' if pacing == 'paced' else ''} frames ({pacing}); "
+                 f"refused messages {refused}, publish errors {errors}")
     counts: dict[str, int] = {}
     for e in events:
         counts[str(e.get("event"))] = counts.get(str(e.get("event")), 0) + 1
@@ -376,6 +428,17 @@ def main(args: argparse.Namespace) -> int:
     if args.frames < 0:
         print("soul-ao up: error: --frames must be >= 0", file=sys.stderr)
         return 2
+    if args.rt_priority is None:
+        args.rt_priority = REALTIME_DEFAULT_PRIORITY if args.pacing == "realtime" else scheduling.NORMAL
+    groups = COMPOSITIONS[args.compose]
+    groups = [LOOP_NODES] if groups is True else list(groups or [])
+    processes = [*LOOP_NODES, *("+".join(g) for g in groups), *(["recorder"] if args.record else [])]
+    try:
+        scheduling.check_priority(args.rt_priority)
+        affinity = scheduling.parse_affinity(args.cpu, processes)
+    except scheduling.SchedulingError as err:
+        print(f"soul-ao up: error: {err}", file=sys.stderr)
+        return 2
     if args.view:
         from soul_ao.errors import ParameterError
         from soul_ao.nodes.live_view import LiveViewOptions
@@ -389,6 +452,8 @@ def main(args: argparse.Namespace) -> int:
             return 2
     config = config_from_args(args)
     print(header(config, args), flush=True)
+    if (refusal := scheduling.realtime_refusal(args.rt_priority)) is not None:
+        print(f"soul-ao up: {refusal}", file=sys.stderr, flush=True)
     with calibration_report():
         SoulSystem.build(config)
 
@@ -402,6 +467,7 @@ def main(args: argparse.Namespace) -> int:
 
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     graph = LoopGraph(args.config, args.overrides, namespace=args.namespace, pacing=args.pacing,
+                      rt_priority=args.rt_priority, cpus=affinity,
                       domain_id=args.domain_id, with_recorder=args.record, max_frames=args.frames,
                       composed=COMPOSITIONS[args.compose])
     if args.view:
@@ -413,7 +479,7 @@ def main(args: argparse.Namespace) -> int:
     last_values: tuple[float, float] | None = None
     last_frame_seen: int | None = None
     rate = config.loop.frame_rate_hz
-    watch = RealTimeWatch(rate, check_rate=args.pacing == "realtime")
+    watch = RealTimeWatch(rate, check_rate=args.pacing != "lockstep", pacing=args.pacing)
     try:
         graph.start()
         print(f"started {', '.join(f'{n.name} (pid {n.pid})' for n in graph.nodes)}; "

@@ -3,8 +3,10 @@
 Every node is a thin adapter over one stage of :mod:`soul_ao.stages`. This module gives them:
 
 - the common parameters: ``config_file`` (YAML over the built-in default, ``''`` = default),
-  ``overrides`` (``key=value`` strings), ``pacing`` (``lockstep`` | ``realtime``) and ``max_frames``
-  (0 = run forever), all read-only once the node runs;
+  ``overrides`` (``key=value`` strings), ``pacing`` (:data:`PACING_MODES`), ``max_frames``
+  (0 = run forever), ``rt_priority`` (0 = normal scheduling, 1-99 = SCHED_FIFO) and ``cpus``
+  (``"0,1"``, ``""`` = any), all read-only once the node runs (:mod:`soul_ao.nodes.scheduling`
+  applies the last two to every thread of the process);
 - :data:`LOOP_QOS`: reliable, keep-last 100, transient-local. Transient-local makes a publisher hand
   its last 100 messages to a subscriber that matches late: frame 0 is never lost at start-up, and a
   restarted node receives the recent frames it needs to rejoin (see :mod:`soul_ao.nodes.graph`);
@@ -49,7 +51,8 @@ import numpy as np
 from soul_ao.config import SoulConfig, load_config
 from soul_ao.errors import NonFiniteError, ShapeError, SoulAOError
 from soul_ao.frame_messages import decode_frames, encode_cdr
-from soul_ao.nodes import exit_codes
+from soul_ao.nodes import exit_codes, scheduling
+from soul_ao.nodes.pacing import PACING_MODES
 from soul_ao.nodes.intra_process import IntraProcessBus, LocalSubscription
 
 import rclpy
@@ -62,7 +65,6 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from rclpy.task import Future
 from std_msgs.msg import Float32MultiArray, String
 
-PACING_MODES = ("lockstep", "realtime")
 #: Messages each publisher keeps (and hands to a late-joining subscriber): the slack a slow subscriber
 #: (recorder, monitor) has before a reliable keep-last publisher overwrites what it has not taken yet.
 LOOP_HISTORY_DEPTH = 100
@@ -144,6 +146,8 @@ class LoopNode(Node):
         self.declare_parameter("overrides", Parameter.Type.STRING_ARRAY, ro)
         self.declare_parameter("pacing", "lockstep", ro)
         self.declare_parameter("max_frames", 0, ro)
+        self.declare_parameter("rt_priority", scheduling.NORMAL, ro)
+        self.declare_parameter("cpus", "", ro)
         config_file = str(self.get_parameter("config_file").value or "")
         # declared by type only (an empty list has no type for rcl): unset when no overrides are given
         overrides_parameter = self.get_parameter_or("overrides", None)
@@ -151,6 +155,10 @@ class LoopNode(Node):
         self.pacing = str(self.get_parameter("pacing").value)
         if self.pacing not in PACING_MODES:
             raise SoulAOError(f"parameter pacing: must be one of {', '.join(PACING_MODES)}, got {self.pacing!r}")
+        #: every node but the turbulence source works the same in lockstep and paced
+        self.lockstep = self.pacing != "realtime"
+        self.rt_priority = scheduling.check_priority(int(self.get_parameter("rt_priority").value))
+        self.cpus = scheduling.check_cpus(scheduling.parse_cpus(str(self.get_parameter("cpus").value)))
         self.max_frames = int(self.get_parameter("max_frames").value)
         if self.max_frames < 0:
             raise SoulAOError(f"parameter max_frames: must be >= 0 (0 = forever), got {self.max_frames}")
@@ -368,7 +376,7 @@ class LoopNode(Node):
         """
         k = self.next_frame
         if k not in pending:
-            if self.pacing != "realtime" or not pending:
+            if self.lockstep or not pending:
                 return None
             newer = min(pending)
             self.missed += newer - k
@@ -390,7 +398,8 @@ class LoopNode(Node):
         payload = {"node": self.get_fully_qualified_name(), "pacing": self.pacing, "frame": self.last_frame,
                    "frames": self.frames_done, "rate_hz": round(rate, 2), "missed": self.missed,
                    "late": self.late, "refused": self.refused, "publish_errors": self.publish_errors,
-                   "process_ms": self.process_ms.summary(), **self.extra_diagnostics()}
+                   "process_ms": self.process_ms.summary(), "scheduling": scheduling.describe_current(),
+                   **self.extra_diagnostics()}
         self.diag_pub.publish(event_message(payload))
 
     def finish(self) -> None:
@@ -532,6 +541,7 @@ def run_nodes(node_classes: Sequence[type[LoopNode]], args: Sequence[str] | None
             nodes.append(node_class(system=nodes[0].system if nodes else None, bus=bus))
         if bus is not None:
             bus.connect()
+        nodes[0].get_logger().info(apply_process_scheduling(nodes))
         executor = EventsExecutor()
         for node in nodes:
             executor.add_node(node)
@@ -567,6 +577,14 @@ def run_nodes(node_classes: Sequence[type[LoopNode]], args: Sequence[str] | None
     # The watchdog stays armed: the interpreter's own exit, 0.7-1.9 s after this return (measured,
     # 4 loop nodes at load 9), is bounded too. run_nodes is the main() of its process.
     return code
+
+
+def apply_process_scheduling(nodes: Sequence[LoopNode]) -> str:
+    """Real-time scheduling of this process from its nodes' ``rt_priority`` (the highest) and ``cpus``
+    (their union); one line saying what was done, or why the OS did not permit it."""
+    priority = max(n.rt_priority for n in nodes)
+    cpus = sorted({c for n in nodes for c in n.cpus})
+    return f"scheduling: {scheduling.apply_scheduling(priority, cpus)}"
 
 
 def _arm_exit_watchdog() -> bool:

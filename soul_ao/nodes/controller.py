@@ -10,7 +10,7 @@ measured residual or the commands stay beyond their limits (``safety.*``) for ``
 frames; the mirror is flattened (m = 0), ``loop_closed`` becomes false and a ``loop_opened`` event
 gives frame and reason. Closing the loop again (``loop_closed: true``) is the operator's decision.
 
-Pacing: ``lockstep`` processes frame ``k`` once its slopes are there *and* the ASM's ``asm_limits``
+Pacing: ``lockstep`` (and ``paced``) processes frame ``k`` once its slopes are there *and* the ASM's ``asm_limits``
 of frame ``k - 1`` has been seen: when the ASM refused command ``k - 1`` and opened the loop
 (``limit_action: open_loop``), frame ``k`` is computed open, exactly as :class:`soul_ao.loop.LockstepLoop`
 does. ``realtime`` processes slopes on arrival and reacts to ``asm_limits`` when it comes.
@@ -170,7 +170,7 @@ class ControllerNode(LoopNode):
             k = self.next_pending(self.slopes)
             if k is None:
                 return
-            if self.pacing == "lockstep" and k > self.start_frame and self.limits_seen < k - 1:
+            if self.lockstep and k > self.start_frame and self.limits_seen < k - 1:
                 return                                       # wait for the ASM's verdict on command k - 1
             self.step(k, self.slopes.pop(k))
             self.next_frame = k + 1

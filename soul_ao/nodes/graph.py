@@ -35,7 +35,8 @@ from typing import Any, Sequence
 import yaml
 
 from soul_ao.errors import SoulAOError
-from soul_ao.nodes import exit_codes
+from soul_ao.nodes import exit_codes, scheduling
+from soul_ao.nodes.pacing import check_pacing
 from soul_ao.nodes.ros_env import ros_environment
 
 #: Reader queue of :class:`LoopMonitor` (frames it can fall behind without losing any).
@@ -79,7 +80,7 @@ class LoopGraph:
         config_path: YAML file over the built-in default configuration (None = default).
         overrides: ``key=value`` configuration overrides (the nodes' ``overrides`` parameter).
         namespace: ROS namespace of every node and topic.
-        pacing: ``lockstep`` or ``realtime``.
+        pacing: ``lockstep``, ``paced`` or ``realtime`` (:mod:`soul_ao.nodes.pacing`).
         domain_id: ROS_DOMAIN_ID of the processes (None = inherit).
         with_recorder: also start the ``recorder`` node.
         composed: run loop nodes composed (``soul_ao.nodes.composed``, one executor per process)
@@ -93,6 +94,11 @@ class LoopGraph:
         node_parameters: per-node parameters, ``{"controller": {"gain_scale": 0.5}}``.
         log_dir: where the node logs go (default: a temporary folder removed at stop).
         env: more environment variables for the processes.
+        rt_priority: 0 (normal scheduling) or the SCHED_FIFO priority of the loop nodes' processes; the
+            recorder runs :data:`soul_ao.nodes.scheduling.RECORDER_BELOW` below it, the live view at
+            normal priority (:mod:`soul_ao.nodes.scheduling`; where the OS does not permit it, each
+            process says so in its log and runs at normal priority).
+        cpus: process (or loop node) name -> the CPUs it is pinned to, e.g. ``{"controller": (1,)}``.
         launch_prefix: process name -> the command its command line is run under, e.g.
             ``{"controller": ["ip", "netns", "exec", "soul_b"]}`` (a network namespace: the graph
             across two "hosts" on one machine); the prefix must exec the command (same pid), so
@@ -101,13 +107,18 @@ class LoopGraph:
 
     def __init__(self, config_path: str | os.PathLike[str] | None = None, overrides: Sequence[str] = (), *,
                  namespace: str = "/soul", pacing: str = "lockstep", domain_id: int | None = None,
+                 rt_priority: int = 0, cpus: dict[str, Sequence[int]] | None = None,
                  with_recorder: bool = False, observers: int = 0, extra_ros_args: Sequence[str] = (), max_frames: int = 0,
                  composed: bool | Sequence[Sequence[str]] = False,
                  node_parameters: dict[str, dict[str, Any]] | None = None,
                  log_dir: str | os.PathLike[str] | None = None, env: dict[str, str] | None = None,
                  launch_prefix: dict[str, Sequence[str]] | None = None) -> None:
-        if pacing not in ("lockstep", "realtime"):
-            raise GraphError(f"pacing must be lockstep or realtime, got {pacing!r}")
+        try:
+            check_pacing(pacing)
+            scheduling.check_priority(rt_priority)
+            affinity = {name: scheduling.check_cpus(c) for name, c in (cpus or {}).items()}
+        except (ValueError, scheduling.SchedulingError) as err:
+            raise GraphError(str(err)) from err
         self.config_path = "" if config_path is None else str(Path(config_path).resolve())
         self.overrides = [str(o) for o in overrides]
         self.namespace = namespace if namespace.startswith("/") else "/" + namespace
@@ -136,8 +147,27 @@ class LoopGraph:
             source.setdefault("wait_for_subscribers", audience)
         if with_recorder:                         # and the recorder has a reader on every topic
             source.setdefault("wait_for_recorder", True)
+        self._schedule(int(rt_priority), affinity)
         self._params_file: Path | None = None
         self.launch_prefix = {name: list(prefix) for name, prefix in (launch_prefix or {}).items()}
+
+    def _schedule(self, rt_priority: int, affinity: dict[str, tuple[int, ...]]) -> None:
+        """Write ``rt_priority`` and ``cpus`` into the per-node parameters (a composed process applies
+        the highest priority and the union of the CPUs of the nodes it hosts)."""
+        hosted_by = {name: n for n in self.nodes for name in (n.hosted or (n.name,))}
+        unknown = set(affinity) - {n.name for n in self.nodes} - set(hosted_by)
+        if unknown:
+            raise GraphError(f"cpus: no process {sorted(unknown)} in this graph "
+                             f"(processes: {', '.join(n.name for n in self.nodes)})")
+        self.rt_priority = rt_priority
+        for name, node in hosted_by.items():
+            params = self.parameters.setdefault(name, {})
+            if rt_priority:
+                below = max(scheduling.priority_range()[0], rt_priority - scheduling.RECORDER_BELOW)
+                params.setdefault("rt_priority", below if name == "recorder" else rt_priority)
+            cpus = sorted({*affinity.get(name, ()), *affinity.get(node.name, ())})
+            if cpus:
+                params.setdefault("cpus", scheduling.format_cpus(cpus))
 
     # --- nodes -----------------------------------------------------------------------------------
     def node(self, name: str) -> NodeProcess:

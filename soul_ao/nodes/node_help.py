@@ -17,8 +17,10 @@ from soul_ao.config import SoulConfig, load_config
 COMMON_PARAMETERS: tuple[tuple[str, str, str, str], ...] = (
     ("config_file", "string", "''", "YAML file over the built-in default configuration ('' = default)"),
     ("overrides", "string[]", "unset", "configuration overrides 'key=value', e.g. ['seed=3']"),
-    ("pacing", "string", "lockstep", "lockstep | realtime"),
+    ("pacing", "string", "lockstep", "lockstep | paced (lock-step at the rate) | realtime"),
     ("max_frames", "int", "0", "stop after this many frames (0 = run forever)"),
+    ("rt_priority", "int", "0", "SCHED_FIFO priority 1-99 of every thread of the process (0 = normal scheduling)"),
+    ("cpus", "string", "''", "CPUs to pin the process to, e.g. '1' or '0-1' ('' = any)"),
 )
 
 

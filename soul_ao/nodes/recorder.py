@@ -23,6 +23,13 @@ also a ROS parameter of the same name (``output``, ``include``, ``exclude``, ``m
 - QoS: keep-last ``qos_depth`` (default 10,000, 10 s at 1 kHz), reliable unless every publisher is
   best-effort, transient-local when every publisher is (so a late recorder still gets the loop
   topics' last frames). The publishers' offered QoS are stored in the channel metadata.
+- Lag: how far the recorder may fall behind without losing a message is two depths: the writers'
+  history (100 messages of a loop topic, 0.4 s at 250 Hz; 2000 frames of telemetry) bridges a late
+  receipt (its DDS threads waited for a core), its own queue (``qos_depth``) a late take. Both lags'
+  maxima are in the report rows (``delivery_lag_ms``, ``take_lag_ms``), and a line is printed at stop
+  for a topic where either held more than half of its depth. Under ``soul-ao up --rt-priority P`` the
+  recorder runs SCHED_FIFO at ``P - 5`` (parameters ``rt_priority``, ``cpus``): below the loop
+  nodes, which it never delays, above everything else on the machine.
 - Types: any type whose definition is in the installed ROS ``.msg`` files (``msg_defs/`` without
   ROS) or in rosbags' Kilted typestore and whose Python message class imports; any other type is
   skipped with a warning naming topic and type.
@@ -56,7 +63,7 @@ from soul_ao.bag import schemas
 from soul_ao.bag.writer import BagWriter, qos_profile
 from soul_ao.errors import BagError, SoulAOError
 from soul_ao.frame_messages import FrameTracker
-from soul_ao.nodes import exit_codes
+from soul_ao.nodes import exit_codes, scheduling
 
 SYSTEM_TOPICS = ("/rosout", "/parameter_events")
 #: Shortest time between two take rounds [s]: messages arriving meanwhile wait in the readers' queues
@@ -107,6 +114,9 @@ class TopicStats:
     frames: int = 0             #: frames in them (a telemetry batch holds several)
     bytes: int = 0
     tracker: FrameTracker | None = None
+    writer_depth: int = 0       #: the smallest history its publishers keep (messages; 0 = unknown)
+    delivery_lag_ns: int = 0    #: longest publish -> DDS receipt in the recorder (the writers' history bridges it)
+    take_lag_ns: int = 0        #: longest receipt -> take (the recorder's own queue, qos_depth deep, bridges it)
 
     def row(self) -> dict[str, Any]:
         """One report row: messages recorded and, for frame topics, frames recorded, frames published
@@ -124,7 +134,24 @@ class TopicStats:
                 repeated=t.repeated,
                 out_of_order=t.out_of_order,
             )
+        if self.recorded:
+            out.update(delivery_lag_ms=round(self.delivery_lag_ns * 1e-6, 3), take_lag_ms=round(self.take_lag_ns * 1e-6, 3))
         return out
+
+    def lag_warning(self, duration_s: float, qos_depth: int) -> str | None:
+        """A line when the recorder came within half of losing messages on this topic: a lag that held
+        more than half of the writers' history (delivery) or of its own queue (take) in messages."""
+        if self.recorded < 2 or duration_s <= 0:
+            return None
+        rate = self.recorded / duration_s                      # messages per second
+        for what, lag_ns, depth in (("delivery", self.delivery_lag_ns, self.writer_depth),
+                                    ("take", self.take_lag_ns, qos_depth)):
+            held = lag_ns * 1e-9 * rate
+            if depth and held > 0.5 * depth:
+                return (f"recorder: {self.name}: {what} lag up to {lag_ns * 1e-6:.0f} ms = ~{held:.0f} messages, more "
+                        f"than half of the {depth} kept for it: close to losing messages (give the recorder a core "
+                        f"or a priority: --rt-priority)")
+        return None
 
 
 @dataclass
@@ -141,6 +168,8 @@ class RecorderOptions:
     discovery_period: float = 0.5
     qos_depth: int = DEFAULT_QOS_DEPTH
     chunk_size: int = 768 * 1024
+    rt_priority: int = 0        #: SCHED_FIFO priority (0: normal); LoopGraph sets it below the loop nodes'
+    cpus: str = ""              #: CPU list to pin to ("": any)
     extra: dict[str, Any] = field(default_factory=dict)
 
 
@@ -246,6 +275,8 @@ class Recorder:
         self._skipped: set[str] = set()
         self._wait_set: Any = None
         self._stop = False
+        self._started: float | None = None
+        self._ended: float | None = None
         self.error: BaseException | None = None
 
     # -- discovery -------------------------------------------------------------------------------
@@ -293,7 +324,9 @@ class Recorder:
             )
             self.writer.add_topic(topic, type_name, qos_profiles=offered or [qos_profile()], type_hash=digest or None,
                                   definition=definition)
-            stats = TopicStats(topic, schemas.normalize_type(type_name))
+            stats = TopicStats(topic, schemas.normalize_type(type_name),
+                               writer_depth=min((i.qos_profile.depth for i in infos
+                                                 if i.qos_profile.history == HistoryPolicy.KEEP_LAST), default=0))
             if stats.type_name == schemas.FLOAT32_MULTI_ARRAY:
                 stats.tracker = FrameTracker(topic, infer_step=True)
             self.stats[topic] = stats
@@ -337,6 +370,9 @@ class Recorder:
                 pub_ns = info.get("source_timestamp") or log_ns
                 seq = int(info.get("publication_sequence_number") or 0) & 0xFFFFFFFF
                 taken.append((log_ns, topic, data, pub_ns, seq))
+                now_ns = time.time_ns()
+                stats.delivery_lag_ns = max(stats.delivery_lag_ns, log_ns - pub_ns)
+                stats.take_lag_ns = max(stats.take_lag_ns, now_ns - log_ns)
                 stats.recorded += 1
                 stats.bytes += len(data)
                 if stats.tracker is not None:
@@ -353,9 +389,13 @@ class Recorder:
         for log_ns, topic, data, pub_ns, seq in taken:
             write(topic, data, log_ns, pub_ns, seq)
 
+    def duration_s(self) -> float:
+        """Seconds from the start of the take loop to now (or to its end)."""
+        return (self._ended or time.monotonic()) - (self._started or time.monotonic())
+
     def spin(self) -> None:
         """Discover and record until :meth:`stop`, ``stop_after`` or a write error (re-raised)."""
-        start = time.monotonic()
+        start = self._started = time.monotonic()
         next_discovery = 0.0
         self.discover()
         print(f"recorder: recording to {self.output}", flush=True)
@@ -396,6 +436,7 @@ class Recorder:
             rest = TAKE_PERIOD_S - (time.monotonic() - round_start)
             if rest > 0 and not self._stop:
                 time.sleep(rest)
+        self._ended = time.monotonic()
 
     def drain(self) -> None:
         """Write what is still queued (after stop, before closing the bag)."""
@@ -458,6 +499,8 @@ _PARAMS: dict[str, Any] = {
     "discovery_period": 0.5,
     "qos_depth": DEFAULT_QOS_DEPTH,
     "chunk_size": 768 * 1024,
+    "rt_priority": 0,
+    "cpus": "",
 }
 
 
@@ -476,6 +519,8 @@ def options_from_node(node: Any) -> RecorderOptions:
         raise BagError(f"parameter qos_depth must be >= 1, got {opts.qos_depth}")
     if opts.discovery_period <= 0:
         raise BagError(f"parameter discovery_period must be > 0 s, got {opts.discovery_period}")
+    scheduling.check_priority(opts.rt_priority)
+    scheduling.check_cpus(scheduling.parse_cpus(opts.cpus))
     for key in ("include", "exclude"):
         try:
             re.compile(getattr(opts, key))
@@ -506,6 +551,8 @@ def main(args: Sequence[str] | None = None) -> int:
     try:
         node = Node("recorder", parameter_overrides=overrides)
         recorder = Recorder(options_from_node(node), node)
+        print("recorder: scheduling: " + scheduling.apply_scheduling(
+            recorder.options.rt_priority, scheduling.parse_cpus(recorder.options.cpus)), flush=True)
         signal.signal(signal.SIGINT, recorder.stop)
         signal.signal(signal.SIGTERM, recorder.stop)
         try:
@@ -525,6 +572,9 @@ def main(args: Sequence[str] | None = None) -> int:
         lost = [r["topic"] for r in rows if r.get("missing")]
         if lost:
             print(f"recorder: frames missing on {', '.join(lost)}", file=sys.stderr, flush=True)
+        for stats in recorder.stats.values():
+            if (warning := stats.lag_warning(recorder.duration_s(), recorder.options.qos_depth)):
+                print(warning, file=sys.stderr, flush=True)
         if code == exit_codes.FINISHED:
             exit_codes.arm_teardown_cut()       # the bag is whole: a hung ROS teardown is cut (exit 14)
     except SoulAOError as err:

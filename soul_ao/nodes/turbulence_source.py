@@ -9,6 +9,11 @@ Pacing:
   been seen (the shape the WFS needs to measure it), so at most ``d`` frames are in flight and no
   frame is ever dropped. Frame ``k + 1`` is computed right after ``k`` is published, while the rest
   of the loop works.
+- ``paced``: lock-step (the same frames, bit for bit), with frame ``k`` also held until its
+  wall-clock time ``t0 + k / loop.frame_rate_hz`` (``t0`` the release of the first frame): the loop
+  runs at its rate whenever the machine can. A frame released more than one period after its time
+  counts as ``behind`` in the diagnostics and re-anchors the clock (no burst to catch up): the
+  loop then runs slower than asked, and only slower, never differently.
 - ``realtime``: a timer at ``loop.frame_rate_hz`` publishes one frame per tick; a tick that comes
   later than one frame period after its due time counts as a missed deadline.
 
@@ -73,6 +78,8 @@ class TurbulenceSourceNode(LoopNode):
         self.frame_time_s = self.config.loop.frame_time_s
         self.subscribe_array("actuator_positions", (self.system.asm.n_actuators,), self.on_positions)
         self.t0: float | None = None
+        #: paced: frames released more than one period after their wall-clock time
+        self.behind = 0
         self.wait_for_subscribers = int(self.declare_parameter("wait_for_subscribers", 1).value)
         self.wait_for_recorder = bool(self.declare_parameter("wait_for_recorder", False).value)
         self.audience_ready = self.wait_for_subscribers <= 0 and not self.wait_for_recorder
@@ -83,6 +90,8 @@ class TurbulenceSourceNode(LoopNode):
         super().start_timers()
         if self.pacing == "realtime":
             self.timer = self.create_timer(self.frame_time_s, self.on_tick)
+        elif self.pacing == "paced":                    # releases a frame whose inputs came before its time
+            self.timer = self.create_timer(self.frame_time_s, self.on_pace_tick)
         if not self.audience_ready:
             self.audience_timer = self.create_timer(0.05, self.check_audience)
 
@@ -95,7 +104,7 @@ class TurbulenceSourceNode(LoopNode):
             self.audience_ready = True
             self.destroy_timer(self.audience_timer)
             self.get_logger().info(f"{max(counts)} subscribers: starting")
-            if self.pacing == "lockstep":
+            if self.lockstep:
                 self.release()
 
     def recorder_ready(self) -> bool:
@@ -144,7 +153,7 @@ class TurbulenceSourceNode(LoopNode):
         if self.next_frame is None:
             self.start_at(max(0, frame - self.delay + 1))
         self.positions_seen = max(self.positions_seen, frame)
-        if self.pacing == "lockstep":
+        if self.lockstep:
             self.release()
 
     def start_at(self, frame: int) -> None:
@@ -178,8 +187,36 @@ class TurbulenceSourceNode(LoopNode):
             self.finish()
 
     def release(self) -> None:
+        """Publish every prepared frame whose mirror shape has been seen (lock-step) and, paced,
+        whose wall-clock time has come."""
         while self.audience_ready and self.ready is not None and self.ready.frame <= self.positions_seen:
+            if self.pacing == "paced" and not self.frame_time_reached(self.ready.frame):
+                return                                  # the timer releases it at its time
             self.publish_ready()
+
+    def frame_time_reached(self, frame: int) -> bool:
+        """Paced: whether ``frame``'s wall-clock time has come; a frame more than one period past its
+        time counts as behind and re-anchors the clock (the loop slows down, never bursts)."""
+        if self.t0 is None:
+            return False                    # the first frame waits for a tick, which sets the clock
+        now = time.perf_counter()
+        due = self.t0 + frame * self.frame_time_s
+        if now < due:
+            return False
+        if now - due > self.frame_time_s:
+            self.behind += 1
+            self.t0 = now - frame * self.frame_time_s
+        return True
+
+    def on_pace_tick(self) -> None:
+        """Paced: the frame clock. The first releasable frame's time is this tick's scheduled time, so
+        that every later frame's time is a tick's scheduled time too (a timer fires at or after it)."""
+        if self.t0 is None and self.audience_ready and self.ready is not None \
+                and self.ready.frame <= self.positions_seen:
+            until_next_s = (self.timer.time_until_next_call() or 0) * 1e-9
+            tick = time.perf_counter() + min(until_next_s, self.frame_time_s) - self.frame_time_s
+            self.t0 = tick - self.ready.frame * self.frame_time_s
+        self.release()
 
     def on_tick(self) -> None:
         if self.ready is None or not self.audience_ready:
@@ -195,7 +232,7 @@ class TurbulenceSourceNode(LoopNode):
 
     def extra_diagnostics(self) -> dict[str, Any]:
         rate = self.config.loop.frame_rate_hz
-        return {"frame_rate_hz": rate}
+        return {"frame_rate_hz": rate, **({"behind": self.behind} if self.pacing == "paced" else {})}
 
 
 def main(args: list[str] | None = None) -> int:

@@ -7,7 +7,7 @@ every frame); telemetry in batches of ``telemetry.batch_frames`` frames: ``resid
 residual, nm), ``strehl`` ([Marechal SR at the science band, residual rms nm]); and, for the
 pyramid model, ``wfs_frame`` (rows, columns; photo-electrons) every ``telemetry.image_every_frames``.
 
-Pacing: ``lockstep`` measures frame ``k`` once all three inputs of frame ``k`` are there (buffered
+Pacing: ``lockstep`` (and ``paced``) measures frame ``k`` once all three inputs of frame ``k`` are there (buffered
 by frame), in frame order; ``realtime`` measures each turbulence frame on arrival against the newest
 mirror shape of a frame <= ``k``: a shape older than ``k`` (the command came after its deadline)
 counts as ``late`` in the diagnostics.
@@ -86,12 +86,12 @@ class WfsCameraNode(LoopNode):
 
     # --- frames ----------------------------------------------------------------------------------
     def on_input(self, name: str, frame: int, array: np.ndarray, received_ns: int) -> None:
-        if self.next_frame is not None and frame < self.next_frame and not (name == "positions" and self.pacing == "realtime"):
+        if self.next_frame is not None and frame < self.next_frame and not (name == "positions" and not self.lockstep):
             return                                          # already measured (a re-sent history frame)
         self.buffer.put(name, frame, array)
         if name == "opd":
             self.stamps[frame] = received_ns
-        if self.pacing == "lockstep":
+        if self.lockstep:
             self.run_lockstep()
         else:
             self.run_realtime()
