@@ -89,3 +89,16 @@ def test_without_permission_one_line_says_how_to_permit_it_and_the_process_goes_
     rows, said = run_child(20, nobody)
     assert all(int(row[1]) == os.SCHED_OTHER for row in rows), rows
     assert "not permitted" in said and "rtprio" in said and "limits.conf" in said and "normal priority" in said, said
+
+
+@pytest.mark.parametrize("args,words", [
+    (["--rt-priority", "100"], "real-time priority must be 0 (normal scheduling) or 1..99"),
+    (["--cpu", "controller=4096"], "CPU 4096 not on this machine"),
+    (["--cpu", "controler=0"], "no process 'controler' in this graph"),
+    (["--pacing", "fast"], "invalid choice: 'fast' (choose from 'lockstep', 'paced', 'realtime')"),
+])
+def test_up_refuses_bad_scheduling_and_pacing_in_words_before_anything_starts(tmp_path, args, words):
+    got = subprocess.run([sys.executable, "-m", "soul_ao.cli", "up", "--frames", "10", *args], capture_output=True,
+                         text=True, timeout=120, cwd=tmp_path, env={**os.environ, "SOUL_AO_CACHE": str(tmp_path)})
+    assert got.returncode == 2 and words in got.stderr, got.stderr
+    assert "soul-ao up: profile" not in got.stdout and not list(tmp_path.iterdir())    # nothing built or started
