@@ -1,7 +1,13 @@
 """Benchmark of the ROS 2 node graph: real-time rate held, per-hop latency, CPU per node; lock-step speed.
 
 Usage: python bench/bench_graph.py [--duration 60] [--rates 500,750,1000,1250] [--lockstep-frames 300]
-       [--models fast,shack_hartmann,pyramid] [--record] [--set key=value ...]
+       [--models fast,shack_hartmann,pyramid] [--record] [--compose none|two|one] [--pacing realtime|paced]
+       [--rt-priority P] [--hogs N] [--set key=value ...]
+
+``--rt-priority P`` runs the loop nodes SCHED_FIFO at P (the recorder 5 below); ``--hogs N`` starts N
+CPU-bound processes beside the graph for every run (what a busy machine does to it); ``--pacing
+paced`` runs the timed runs as the paced lock-step (frames behind their time are counted instead of
+missed ones); ``--compose`` puts the loop nodes in one or two processes.
 
 With ``--record`` the recorder runs in every graph (to a temporary bag). The in-process lock-step
 rate of the same configuration is measured first, in the same run, and every rate is also given
@@ -22,7 +28,10 @@ CPU from the same 2 cores (without it, frames are counted on the batched strehl 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
+import subprocess
+import sys
 import tempfile
 import time
 
@@ -76,10 +85,34 @@ def recorder_parameters(record: bool, tmp: str) -> dict:
 
 #: --composed: turbulence + WFS in one process, controller + ASM in another (see soul_ao.nodes.composed).
 TWO_PROCESSES = [("turbulence_source", "wfs_camera"), ("controller", "asm")]
+COMPOSITIONS = {"none": False, "two": TWO_PROCESSES, "one": True}
+
+
+@contextlib.contextmanager
+def busy_processes(n: int):
+    """``n`` CPU-bound processes (normal priority) for the duration of a run."""
+    hogs = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(n)]
+    try:
+        yield
+    finally:
+        for hog in hogs:
+            hog.kill()
+            hog.wait()
+
+
+def recorder_losses(graph: LoopGraph) -> int:
+    """Frames published but not recorded, from the recorder's report in its log (-1: no report)."""
+    import re
+
+    log = graph.log("recorder")
+    if "published" not in log:
+        return -1
+    return sum(int(m) for m in re.findall(r"^/\S+\s+\d+\s+\d+\s+\d+\s+(\d+)\s", log, re.M))
 
 
 def realtime(overrides: list[str], rate: float, duration_s: float, record: bool = False,
-             latency: bool = False, composed: bool = False) -> dict:
+             latency: bool = False, composed: bool | list = False, pacing: str = "realtime",
+             rt_priority: int = 0) -> dict:
     domain = unique_domain_id(int(rate))
     ov = [*overrides, f"loop.frame_rate_hz={rate}"]
     config = load_config(None, ov)
@@ -90,9 +123,9 @@ def realtime(overrides: list[str], rate: float, duration_s: float, record: bool 
     clock = "turbulence_modes" if latency else "strehl"
     with tempfile.TemporaryDirectory() as tmp, LoopMonitor([*topics, "strehl"], domain_id=domain,
                                                            keep_values=False) as monitor, \
-            LoopGraph(overrides=ov, pacing="realtime", domain_id=domain, with_recorder=record,
-                      node_parameters=recorder_parameters(record, tmp),
-                      **({"composed": TWO_PROCESSES} if composed else {})) as graph:
+            LoopGraph(overrides=ov, pacing=pacing, domain_id=domain, with_recorder=record,
+                      node_parameters=recorder_parameters(record, tmp), rt_priority=rt_priority,
+                      composed=composed) as graph:
         wait_started(graph, monitor, topic="strehl")
         time.sleep(1.0)                                       # let start-up transients pass
         diag0 = {k: dict(v) for k, v in monitor.diagnostics.items()}
@@ -106,27 +139,31 @@ def realtime(overrides: list[str], rate: float, duration_s: float, record: bool 
         time.sleep(1.5)                                       # one more diagnostics period
         diag = monitor.diagnostics
         dead = graph.poll()
+        graph.stop()
+        recorder_lost = recorder_losses(graph) if record else 0
         opened = [e for e in monitor.events if e.get("event") == "loop_opened"]
         sr = float(monitor.last["strehl"][1][0]) if "strehl" in monitor.last else float("nan")
     delta = {}
-    for key in ("missed", "late"):
+    for key in ("missed", "late", "behind"):
         delta[key] = sum(d.get(key, 0) - diag0.get(n, {}).get(key, 0) for n, d in diag.items())
     frames = last - first
     seen = sum(1 for k in monitor.stamps["strehl"] if first <= k <= last)
     return {"rate": rate, "frames": frames, "achieved_hz": frames / elapsed, "missed": delta["missed"],
-            "late": delta["late"], "lost": max(frames + 1 - seen, 0),
+            "late": delta["late"], "behind": delta["behind"], "lost": max(frames + 1 - seen, 0),
+            "recorder_lost": recorder_lost,
             "latency": hop_latencies(monitor, config.loop.delay_frames) if latency else {},
             "cpu": cpu, "dead": dead, "opened": opened, "sr": sr}
 
 
-def lockstep(overrides: list[str], model: str, n_frames: int, record: bool = False) -> dict:
+def lockstep(overrides: list[str], model: str, n_frames: int, record: bool = False,
+             composed: bool | list = False) -> dict:
     ov = [*overrides, f"wfs.model={model}"]
     config = load_config(None, ov)
     SoulSystem.build(config)
     domain = unique_domain_id(hash(model) % 50)
     with tempfile.TemporaryDirectory() as tmp, LoopMonitor(["slopes"], domain_id=domain, keep_values=False) as monitor, \
             LoopGraph(overrides=ov, domain_id=domain, max_frames=n_frames, with_recorder=record,
-                      node_parameters=recorder_parameters(record, tmp)) as graph:
+                      node_parameters=recorder_parameters(record, tmp), composed=composed) as graph:
         wait_started(graph, monitor, 300)
         k0 = max(monitor.stamps["slopes"])
         graph.wait(3600, LOOP_NODES)
@@ -144,32 +181,44 @@ def main() -> None:
     parser.add_argument("--lockstep-frames", type=int, default=300)
     parser.add_argument("--models", default="fast,shack_hartmann,pyramid")
     parser.add_argument("--record", action="store_true", help="run the recorder in every graph")
-    parser.add_argument("--composed", action="store_true",
-                        help="real time with the loop nodes in two processes (turbulence + WFS, controller + ASM)")
+    parser.add_argument("--compose", choices=tuple(COMPOSITIONS), default="none",
+                        help="loop nodes per process: none (4 processes), two (turbulence + WFS, controller + ASM), one")
+    parser.add_argument("--pacing", choices=("realtime", "paced"), default="realtime", help="pacing of the timed runs")
+    parser.add_argument("--rt-priority", type=int, default=0, help="SCHED_FIFO priority of the loop nodes (0: normal)")
+    parser.add_argument("--hogs", type=int, default=0, help="CPU-bound processes beside the graph in every run")
     parser.add_argument("--latency", action="store_true",
                         help="measure the per-hop latency (this process then reads 4 loop topics: costly)")
     parser.add_argument("--set", dest="overrides", action="append", default=[])
     args = parser.parse_args()
+    composed = COMPOSITIONS[args.compose]
     best = None
     reference = in_process_fps(args.overrides)
-    print(f"machine: {os.cpu_count()} cores; in-process lock-step loop (fast model): {reference:.0f} frames/s; "
-          f"recorder {'on' if args.record else 'off'}")
-    print(f"real time, {args.duration:g} s per rate, overrides {args.overrides or 'none (SOUL scale)'}"
-          + ("; loop nodes in two processes (turbulence + WFS, controller + ASM)" if args.composed else ""))
+    print(f"machine: {os.cpu_count()} cores, load {os.getloadavg()[0]:.1f}; in-process lock-step loop (fast model): "
+          f"{reference:.0f} frames/s; recorder {'on' if args.record else 'off'}; compose {args.compose}; "
+          f"{'SCHED_FIFO ' + str(args.rt_priority) if args.rt_priority else 'normal priority'}; "
+          f"{args.hogs} CPU-bound processes beside the graph")
+    print(f"{args.pacing}, {args.duration:g} s per rate, overrides {args.overrides or 'none (SOUL scale)'}")
     for rate in [float(r) for r in args.rates.split(",") if r]:
-        r = realtime(args.overrides, rate, args.duration, args.record, args.latency, args.composed)
+        with busy_processes(args.hogs):
+            r = realtime(args.overrides, rate, args.duration, args.record, args.latency, composed, args.pacing,
+                         args.rt_priority)
         lat = "  ".join(f"{hop}: {m:.2f}/{p:.2f}" for hop, (m, p) in r["latency"].items())
         cpu = " ".join(f"{n}={c:.0f}%" for n, c in r["cpu"].items())
-        print(f"{rate:6.0f} Hz (x{rate / reference:.2f} of in-process): {r['frames']} frames ({r['achieved_hz']:.0f} Hz), "
-              f"missed {r['missed']}, late {r['late']}, lost {r['lost']} ({100 * (r['missed'] + r['late'] + r['lost']) / max(r['frames'], 1):.2f} %); "
-              f"{'loop OPENED by the safety' if r['opened'] else 'loop closed'}, last SR {r['sr']:.3f}; "
+        bad = r["missed"] + r["late"] + r["lost"] + r["behind"]
+        print(f"{rate:6.0f} Hz (x{rate / reference:.2f} of in-process): {r['frames']} frames ({r['achieved_hz']:.0f} Hz, "
+              f"x{r['achieved_hz'] / reference:.2f}), missed {r['missed']}, late {r['late']}, lost {r['lost']}"
+              + (f", behind {r['behind']}" if args.pacing == "paced" else "")
+              + f" ({100 * bad / max(r['frames'], 1):.2f} %)"
+              + (f", recorder lost {r['recorder_lost']}" if args.record else "")
+              + f"; {'loop OPENED by the safety' if r['opened'] else 'loop closed'}, last SR {r['sr']:.3f}; "
               + (f"latency ms median/p99 {lat}; " if lat else "") + f"CPU {cpu}"
               + (f"; DIED {r['dead']}" if r["dead"] else ""), flush=True)
-        if r["missed"] == 0 and r["late"] == 0 and r["lost"] == 0 and not r["dead"]:
+        if bad <= 1e-3 * r["frames"] and not r["opened"] and not r["dead"] and r["recorder_lost"] <= 0:
             best = rate
-    print(f"highest real-time rate held without a missed deadline: {best if best else 'none'} Hz")
+    print(f"highest rate held (<= 0.1 % missed + late + lost, loop closed): {best if best else 'none'} Hz")
     for model in [m for m in args.models.split(",") if m]:
-        r = lockstep(args.overrides, model, args.lockstep_frames, args.record)
+        with busy_processes(args.hogs):
+            r = lockstep(args.overrides, model, args.lockstep_frames, args.record, composed)
         print(f"lock-step {model:15s}: {r['fps']:7.1f} frames/s ({r['frames']} frames, x{r['realtime_factor']:.3f} "
               f"of real time at the configured rate" + (f", x{r['fps'] / reference:.2f} of in-process" if model == "fast" else "")
               + ")", flush=True)

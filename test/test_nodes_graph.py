@@ -24,6 +24,7 @@ from soul_ao.nodes import exit_codes  # noqa: E402
 from soul_ao.nodes.graph import LoopGraph, LoopMonitor  # noqa: E402
 from soul_ao.nodes.param_client import ParamClient  # noqa: E402
 from soul_ao.nodes.ros_env import find_executable, ros_environment  # noqa: E402
+from bag_validate import assert_doctor_clean  # noqa: E402
 from graph_support import NAMESPACE, calibration_cache, domain, lockstep_reference  # noqa: E402
 
 SMALL = ("wfs.n_subapertures=20", "wfs.pupil_separation_subap=24", "wfs.detector_pixels=60",
@@ -97,19 +98,29 @@ def test_composed_loop_nodes_are_bit_identical_to_the_in_process_loop(cache_env,
         np.testing.assert_array_equal(run[topic], reference[topic], err_msg=topic)
 
 
-def test_a_composed_graph_records_every_frame_as_the_in_process_loop_computes_it(cache_env, reference, tmp_path):
+@pytest.mark.parametrize("composed,recorder_composed", [
+    ([("turbulence_source", "wfs_camera"), ("controller", "asm")], False),
+    ([("turbulence_source", "wfs_camera"), ("controller", "asm")], True),
+    (True, True)], ids=["recorder-apart", "recorder-with-turbulence-and-wfs", "recorder-in-the-one-process"])
+def test_a_composed_graph_records_every_frame_as_the_in_process_loop_computes_it(cache_env, reference, tmp_path,
+                                                                                 composed, recorder_composed):
     """Composed, the nodes hand frames over in process: the recorder, in a process of its own, still
-    gets every frame of every topic through DDS, in order, with the same bits."""
+    gets every frame of every topic through DDS, in order, with the same bits; composed with loop
+    nodes, it gets theirs from the intra-process bus, the same bytes, and the bag is as valid."""
     from soul_ao.bag.reader import read_arrays
 
     bag = tmp_path / "composed"
     d = domain()
     with LoopGraph(overrides=SMALL, domain_id=d, max_frames=N_FRAMES, env=cache_env, with_recorder=True,
-                   composed=[("turbulence_source", "wfs_camera"), ("controller", "asm")],
+                   composed=composed, recorder_composed=recorder_composed,
                    node_parameters={"recorder": {"output": str(bag)}}) as graph:
         finished = graph.wait(90, [n.name for n in graph.nodes if n.name != "recorder"])
+        if recorder_composed:                      # the recorder ends with its process: bag closed, report said
+            assert graph.finished_runs(), graph.report()
+            assert "recorder: bag" in graph.log("recorder") and "closed" in graph.log("recorder")
         report = graph.report()
     assert finished, report
+    assert_doctor_clean(bag)
     for topic in TOPICS:
         series = read_arrays(bag, f"/soul/{topic}")
         expected = reference[topic]

@@ -104,7 +104,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="live view messages per topic per second (default 15)")
     parser.add_argument("--compose", choices=tuple(COMPOSITIONS), default="none",
                         help="loop nodes per process: none (one process each, default), two (turbulence + WFS, "
-                             "controller + ASM: fastest real time on two cores), one (all four)")
+                             "controller + ASM: fastest real time on two cores), one (all four); with --record the "
+                             "recorder joins the turbulence source's process")
 
 
 class _Stop(Exception):
@@ -468,6 +469,7 @@ def main(args: argparse.Namespace) -> int:
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     graph = LoopGraph(args.config, args.overrides, namespace=args.namespace, pacing=args.pacing,
                       rt_priority=args.rt_priority, cpus=affinity,
+                      recorder_composed=args.compose != "none",
                       domain_id=args.domain_id, with_recorder=args.record, max_frames=args.frames,
                       composed=COMPOSITIONS[args.compose])
     if args.view:

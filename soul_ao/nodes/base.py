@@ -313,10 +313,13 @@ class LoopNode(Node):
         A middleware refusal (e.g. a full history on an overloaded machine) is counted in the
         diagnostics and logged, and the node goes on with the next frame.
         """
-        if self.bus is not None and not batch:
-            self.bus.publish(self._resolved[topic], frame, array)
+        data = encode_cdr(frame, array, labels, batch=batch)
+        if self.bus is not None:
+            if not batch:
+                self.bus.publish(self._resolved[topic], frame, array)
+            self.bus.record(self._resolved[topic], data)
         try:
-            self._publishers_by_topic[topic].publish(encode_cdr(frame, array, labels, batch=batch))
+            self._publishers_by_topic[topic].publish(data)
         except _rclpy_impl.RCLError as err:
             self.publish_errors += 1
             if self.publish_errors == 1 or self.publish_errors % 100 == 0:
@@ -505,10 +508,13 @@ def run_node(node_class: type[LoopNode], args: Sequence[str] | None = None) -> i
     return run_nodes([node_class], argv)
 
 
-def run_nodes(node_classes: Sequence[type[LoopNode]], args: Sequence[str] | None = None) -> int:
+def run_nodes(node_classes: Sequence[type[LoopNode]], args: Sequence[str] | None = None, *,
+              with_recorder: bool = False) -> int:
     """Several loop nodes composed in one process: one system built once and shared (each stage
     uses its own part of it, as in :class:`soul_ao.loop.LockstepLoop`), one executor; otherwise as
-    :func:`run_node`, which is the one-node case.
+    :func:`run_node`, which is the one-node case. ``with_recorder``: the recorder joins them
+    (:mod:`soul_ao.nodes.composed_recorder`): it gets this process's messages without DDS, and
+    closes its bag once the loop nodes have published their last frame.
 
     BLAS is limited to one thread (:func:`soul_ao.threads.limit_blas_threads`, at run time: numpy is
     already imported here, so ``OPENBLAS_NUM_THREADS`` would come too late) before anything is
@@ -532,20 +538,28 @@ def run_nodes(node_classes: Sequence[type[LoopNode]], args: Sequence[str] | None
     signal.signal(signal.SIGTERM, on_signal)
     faulthandler.register(signal.SIGUSR1, all_threads=True)    # kill -USR1: where is it now (into its log)
     nodes: list[LoopNode] = []
+    recorder = None
     executor = None
     code = exit_codes.FINISHED
     watchdog = False
     try:
-        bus = IntraProcessBus() if len(node_classes) > 1 else None
+        bus = IntraProcessBus() if len(node_classes) > 1 or with_recorder else None
+        if with_recorder:
+            bus.expect_recorder()
         for node_class in node_classes:
             nodes.append(node_class(system=nodes[0].system if nodes else None, bus=bus))
         if bus is not None:
             bus.connect()
+        if with_recorder:
+            from soul_ao.nodes.composed_recorder import ComposedRecorder
+            recorder = ComposedRecorder(bus)
         nodes[0].get_logger().info(apply_process_scheduling(nodes))
         executor = EventsExecutor()
         for node in nodes:
             executor.add_node(node)
             node.start_timers()
+        if recorder is not None:
+            recorder.start(nodes[0])
         if bus is not None:
             bus.start(executor)
         while not stop_signal and (waiting := [n for n in nodes if not n.finished.done()]):
@@ -559,6 +573,10 @@ def run_nodes(node_classes: Sequence[type[LoopNode]], args: Sequence[str] | None
         for node in nodes:
             node.flush_telemetry()                  # (nothing left after max_frames)
             node.wait_all_acked(timeout_s=1.0 if stop_signal else 2.0)
+        if recorder is not None:
+            executor.spin_once(timeout_sec=0.05)    # the last events and diagnostics, to the recorder's readers
+            if not recorder.close():
+                code = exit_codes.ERROR
         nodes[0].get_logger().info("run complete: every frame published; leaving ROS")
         watchdog = exit_codes.arm_teardown_cut()
     except (KeyboardInterrupt, ExternalShutdownException):
@@ -569,8 +587,13 @@ def run_nodes(node_classes: Sequence[type[LoopNode]], args: Sequence[str] | None
         code = exit_codes.ERROR
     finally:
         watchdog = watchdog or _arm_exit_watchdog()
+        if recorder is not None:
+            if not recorder.close():                # (a no-op once closed above)
+                code = exit_codes.ERROR
         if executor is not None:
             executor.shutdown()
+        if recorder is not None:
+            recorder.destroy()
         for node in nodes:
             node.destroy_node()
         rclpy.try_shutdown()

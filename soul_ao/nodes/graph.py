@@ -99,6 +99,11 @@ class LoopGraph:
             normal priority (:mod:`soul_ao.nodes.scheduling`; where the OS does not permit it, each
             process says so in its log and runs at normal priority).
         cpus: process (or loop node) name -> the CPUs it is pinned to, e.g. ``{"controller": (1,)}``.
+        recorder_composed: with ``with_recorder``, the recorder joins the turbulence source's
+            process (:mod:`soul_ao.nodes.composed_recorder`: that process's topics reach the bag
+            without DDS, the others through DDS); False: it runs in a process of its own. (The
+            source's process, so that the source can tell that every loop topic is recorded before
+            frame 0: its own topics from the bus, the others from the recorder's DDS readers.)
         launch_prefix: process name -> the command its command line is run under, e.g.
             ``{"controller": ["ip", "netns", "exec", "soul_b"]}`` (a network namespace: the graph
             across two "hosts" on one machine); the prefix must exec the command (same pid), so
@@ -108,6 +113,7 @@ class LoopGraph:
     def __init__(self, config_path: str | os.PathLike[str] | None = None, overrides: Sequence[str] = (), *,
                  namespace: str = "/soul", pacing: str = "lockstep", domain_id: int | None = None,
                  rt_priority: int = 0, cpus: dict[str, Sequence[int]] | None = None,
+                 recorder_composed: bool = False,
                  with_recorder: bool = False, observers: int = 0, extra_ros_args: Sequence[str] = (), max_frames: int = 0,
                  composed: bool | Sequence[Sequence[str]] = False,
                  node_parameters: dict[str, dict[str, Any]] | None = None,
@@ -139,9 +145,13 @@ class LoopGraph:
         loop = [NodeProcess("+".join(g), "soul_ao.nodes.composed", tuple(g)) for g in groups] + \
             [NodeProcess(n, NODE_MODULES[n]) for n in LOOP_NODES if n not in grouped]
         self.nodes: list[NodeProcess] = [*loop, *([NodeProcess("recorder", NODE_MODULES["recorder"])]
-                                                  if with_recorder else [])]
+                                                  if with_recorder and not recorder_composed else [])]
+        if with_recorder and recorder_composed:
+            self._compose_recorder("turbulence_source")
         # The loop waits for its observers' subscriptions, so they see it from frame 0.
-        audience = 1 + int(observers) + int(with_recorder)
+        # (a recorder in the turbulence source's own process reads its topics without a DDS reader)
+        recorder_beside_source = with_recorder and "recorder" in self.node("turbulence_source").hosted
+        audience = 1 + int(observers) + int(with_recorder and not recorder_beside_source)
         source = self.parameters.setdefault("turbulence_source", {})
         if audience > 1:
             source.setdefault("wait_for_subscribers", audience)
@@ -150,6 +160,12 @@ class LoopGraph:
         self._schedule(int(rt_priority), affinity)
         self._params_file: Path | None = None
         self.launch_prefix = {name: list(prefix) for name, prefix in (launch_prefix or {}).items()}
+
+    def _compose_recorder(self, host: str) -> None:
+        """Move the recorder into the process that runs loop node ``host`` (named by its nodes)."""
+        process = self.node(host)
+        hosted = (*(process.hosted or (process.name,)), "recorder")
+        process.name, process.module, process.hosted = "+".join(hosted), "soul_ao.nodes.composed", hosted
 
     def _schedule(self, rt_priority: int, affinity: dict[str, tuple[int, ...]]) -> None:
         """Write ``rt_priority`` and ``cpus`` into the per-node parameters (a composed process applies
@@ -171,8 +187,12 @@ class LoopGraph:
 
     # --- nodes -----------------------------------------------------------------------------------
     def node(self, name: str) -> NodeProcess:
+        """The process named ``name``, or the composed process that runs the node ``name``."""
         for node in self.nodes:
             if node.name == name:
+                return node
+        for node in self.nodes:
+            if name in node.hosted:
                 return node
         raise GraphError(f"no node {name!r} in the graph (nodes: {', '.join(n.name for n in self.nodes)})")
 

@@ -13,6 +13,11 @@ of :class:`soul_ao.nodes.base.LoopNode`:
 - the publisher still writes every frame to DDS for the readers of other processes (recorder,
   monitor, ``ros2 topic echo``), with the topic's QoS and history unchanged.
 
+A recorder composed into the process (``recorder`` among the composed nodes) is the bus's
+:attr:`IntraProcessBus.recorder`: every message a node of the process publishes (loop frames,
+telemetry batches, images) is handed to it as the CDR bytes written to DDS, at its publication, so
+the loop's topics reach the bag with no DDS reader and no wake-up of another process.
+
 Delivery is asynchronous, as through DDS: a published frame is queued and handed over from an
 executor task (``executor.create_task``; Kilted's EventsExecutor has no guard conditions), one queue
 snapshot per task, so a lock-step chain of handlers never recurses and timers, parameter services
@@ -71,6 +76,10 @@ class IntraProcessBus:
         self.queue: deque[tuple[str, int, np.ndarray]] = deque()
         self.executor: Any = None
         self.scheduled = False
+        #: a recorder of this process (``records(topic)``, ``record_local(topic, data, ns)``), or None
+        self.recorder: Any = None
+        #: messages published before the recorder was attached (:meth:`expect_recorder`), for it
+        self._before_recorder: list[tuple[str, bytes, int]] | None = None
 
     # --- wiring (while the nodes are built) -------------------------------------------------------
     def advertise(self, topic: str) -> None:
@@ -111,6 +120,29 @@ class IntraProcessBus:
             return
         self.queue.append((topic, frame, np.array(values, dtype=np.float32)))   # a copy: the publisher may reuse its buffer
         self._schedule()
+
+    def expect_recorder(self) -> None:
+        """A recorder will join this process: keep what is published until it does (as a writer's
+        transient-local history keeps the first frames, the ASM's initial shape, for a late reader)."""
+        self._before_recorder = []
+
+    def attach_recorder(self, recorder: Any) -> None:
+        """Hand every message of this process to ``recorder`` from now on, and what came before."""
+        self.recorder = recorder
+        before, self._before_recorder = self._before_recorder or [], None
+        for topic, data, published_ns in before:
+            recorder.record_local(topic, data, published_ns)
+
+    def record(self, topic: str, data: bytes) -> None:
+        """Hand one published message (its CDR bytes) to this process's recorder, if it records ``topic``."""
+        if self.recorder is not None:
+            self.recorder.record_local(topic, data, time.time_ns())
+        elif self._before_recorder is not None:
+            self._before_recorder.append((topic, data, time.time_ns()))
+
+    def recorded(self, topic: str) -> bool:
+        """Whether this process's recorder records ``topic`` (resolved)."""
+        return self.recorder is not None and self.recorder.records(topic)
 
     def _schedule(self) -> None:
         if self.executor is not None and self.queue and not self.scheduled:

@@ -256,8 +256,13 @@ class Recorder:
         BagError: the bag path cannot be created.
     """
 
-    def __init__(self, options: RecorderOptions, node: Any) -> None:
+    def __init__(self, options: RecorderOptions, node: Any, local_topics: Any = ()) -> None:
         self.options = options
+        #: topics a node of this process publishes (composed: handed over by the intra-process bus,
+        #: see :meth:`record_local`), recorded without a DDS reader
+        self.local_topics = local_topics
+        self._local_taken: list[tuple[int, str, bytes, int, int]] = []
+        self._local_seq: dict[str, int] = {}
         self.node = node
         self.log = node.get_logger()
         self._include = re.compile(options.include) if options.include else None
@@ -275,6 +280,7 @@ class Recorder:
         self._skipped: set[str] = set()
         self._wait_set: Any = None
         self._stop = False
+        self._next_discovery = 0.0
         self._started: float | None = None
         self._ended: float | None = None
         self.error: BaseException | None = None
@@ -296,7 +302,7 @@ class Recorder:
 
         added = 0
         for topic, types in self.node.get_topic_names_and_types():
-            if topic in self.subscriptions or topic in self._skipped or not self.wanted(topic):
+            if topic in self.stats or topic in self._skipped or not self.wanted(topic):
                 continue
             type_name = types[0]
             if len(types) > 1:
@@ -330,6 +336,10 @@ class Recorder:
             if stats.type_name == schemas.FLOAT32_MULTI_ARRAY:
                 stats.tracker = FrameTracker(topic, infer_step=True)
             self.stats[topic] = stats
+            if topic in self.local_topics:      # published in this process: handed over, not taken from DDS
+                self.log.info(f"recording {topic} ({type_name}, in process)")
+                added += 1
+                continue
             self.subscriptions[topic] = self.node.create_subscription(cls, topic, lambda _msg: None, qos, raw=True)
             self.log.info(f"recording {topic} ({type_name})")
             added += 1
@@ -369,18 +379,37 @@ class Recorder:
                 log_ns = info.get("received_timestamp") or time.time_ns()
                 pub_ns = info.get("source_timestamp") or log_ns
                 seq = int(info.get("publication_sequence_number") or 0) & 0xFFFFFFFF
-                taken.append((log_ns, topic, data, pub_ns, seq))
-                now_ns = time.time_ns()
-                stats.delivery_lag_ns = max(stats.delivery_lag_ns, log_ns - pub_ns)
-                stats.take_lag_ns = max(stats.take_lag_ns, now_ns - log_ns)
-                stats.recorded += 1
-                stats.bytes += len(data)
-                if stats.tracker is not None:
-                    frames = frames_of_cdr(data)
-                    if frames is not None:
-                        stats.frames += frames[1]
-                        for frame in range(frames[0], frames[0] + frames[1]):
-                            stats.tracker.observe(frame)
+                self._note(stats, taken, (log_ns, topic, data, pub_ns, seq))
+
+    @staticmethod
+    def _note(stats: TopicStats, taken: list[tuple[int, str, bytes, int, int]],
+              message: tuple[int, str, bytes, int, int]) -> None:
+        """Queue one message for writing and count it in its topic's report."""
+        log_ns, _topic, data, pub_ns, _seq = message
+        taken.append(message)
+        stats.delivery_lag_ns = max(stats.delivery_lag_ns, log_ns - pub_ns)
+        stats.take_lag_ns = max(stats.take_lag_ns, time.time_ns() - log_ns)
+        stats.recorded += 1
+        stats.bytes += len(data)
+        if stats.tracker is not None:
+            frames = frames_of_cdr(data)
+            if frames is not None:
+                stats.frames += frames[1]
+                for frame in range(frames[0], frames[0] + frames[1]):
+                    stats.tracker.observe(frame)
+
+    def records(self, topic: str) -> bool:
+        """Whether ``topic`` (resolved) is being recorded (its first message will be)."""
+        return topic in self.stats
+
+    def record_local(self, topic: str, data: bytes, published_ns: int) -> None:
+        """One message a node of this process has just published (the intra-process bus calls this):
+        the same CDR bytes as on DDS, log and publish time its publication."""
+        stats = self.stats.get(topic)
+        if stats is None:
+            return                      # not recorded (filtered), or published before discovery
+        seq = self._local_seq[topic] = self._local_seq.get(topic, 0) + 1
+        self._note(stats, self._local_taken, (published_ns, topic, data, published_ns, seq))
 
     def _write(self, taken: list[tuple[int, str, bytes, int, int]]) -> None:
         """Write what was taken, in receive order."""
@@ -395,52 +424,63 @@ class Recorder:
 
     def spin(self) -> None:
         """Discover and record until :meth:`stop`, ``stop_after`` or a write error (re-raised)."""
-        start = self._started = time.monotonic()
-        next_discovery = 0.0
-        self.discover()
-        print(f"recorder: recording to {self.output}", flush=True)
+        self.start()
         while not self._stop:
-            now = time.monotonic()
-            if self.options.stop_after > 0 and now - start >= self.options.stop_after:
-                break
-            if now >= next_discovery:
-                self.discover()
-                starting = now - start < STARTUP_DISCOVERY_S
-                next_discovery = now + (min(STARTUP_DISCOVERY_PERIOD_S, self.options.discovery_period) if starting
-                                        else self.options.discovery_period)
-            if not self.subscriptions:
-                time.sleep(0.05)
-                continue
-            if self._wait_set is None:
-                self._wait_set = self._make_wait_set()
-            ws = self._wait_set
-            ws.clear_entities()
-            by_pointer = {}
-            for topic, sub in self.subscriptions.items():
-                ws.add_subscription(sub.handle)
-                by_pointer[sub.handle.pointer] = (topic, sub)
-            services = {}
-            for service in self.node.services:
-                ws.add_service(service.handle)
-                services[service.handle.pointer] = service
             round_start = time.monotonic()
-            with self.node.context.handle:
-                ws.wait(50_000_000)  # 50 ms: signals and discovery are served at least this often
-            taken: list[tuple[int, str, bytes, int, int]] = []
-            for pointer in ws.get_ready_entities("subscription"):
-                topic, sub = by_pointer[pointer]
-                self._take(topic, sub, taken)
-            self._write(taken)
-            for pointer in ws.get_ready_entities("service"):
-                self._serve(services[pointer])
+            if self.options.stop_after > 0 and round_start - self._started >= self.options.stop_after:
+                break
+            self.take_round(50_000_000)     # 50 ms: signals and discovery are served at least this often
             rest = TAKE_PERIOD_S - (time.monotonic() - round_start)
             if rest > 0 and not self._stop:
                 time.sleep(rest)
         self._ended = time.monotonic()
 
+    def start(self) -> None:
+        """First discovery; says where the bag goes."""
+        self._started = time.monotonic()
+        self.discover()
+        print(f"recorder: recording to {self.output}", flush=True)
+
+    def take_round(self, wait_ns: int) -> None:
+        """One round: discovery when due, every message waiting on every reader (waiting up to
+        ``wait_ns`` for the first), the parameter services, and what was handed over in process;
+        written in receive order."""
+        now = time.monotonic()
+        if now >= self._next_discovery:
+            self.discover()
+            starting = now - (self._started or now) < STARTUP_DISCOVERY_S
+            self._next_discovery = now + (min(STARTUP_DISCOVERY_PERIOD_S, self.options.discovery_period) if starting
+                                          else self.options.discovery_period)
+        taken, self._local_taken = self._local_taken, []
+        if not self.subscriptions:
+            if wait_ns and not taken:
+                time.sleep(min(wait_ns * 1e-9, 0.05))
+            self._write(taken)
+            return
+        if self._wait_set is None:
+            self._wait_set = self._make_wait_set()
+        ws = self._wait_set
+        ws.clear_entities()
+        by_pointer = {}
+        for topic, sub in self.subscriptions.items():
+            ws.add_subscription(sub.handle)
+            by_pointer[sub.handle.pointer] = (topic, sub)
+        services = {}
+        for service in self.node.services:
+            ws.add_service(service.handle)
+            services[service.handle.pointer] = service
+        with self.node.context.handle:
+            ws.wait(0 if taken else wait_ns)
+        for pointer in ws.get_ready_entities("subscription"):
+            topic, sub = by_pointer[pointer]
+            self._take(topic, sub, taken)
+        self._write(taken)
+        for pointer in ws.get_ready_entities("service"):
+            self._serve(services[pointer])
+
     def drain(self) -> None:
         """Write what is still queued (after stop, before closing the bag)."""
-        taken: list[tuple[int, str, bytes, int, int]] = []
+        taken, self._local_taken = self._local_taken, []
         for topic, sub in self.subscriptions.items():
             self._take(topic, sub, taken)
         self._write(taken)
@@ -455,6 +495,19 @@ class Recorder:
         self.writer.custom_data[REPORT_KEY] = yaml.safe_dump(rows, sort_keys=False)
         self.writer.close()
         return rows
+
+
+def print_report(recorder: Recorder, rows: list[dict[str, Any]]) -> None:
+    """What the recorder says once its bag is closed: the bag, the per-topic report, what is missing
+    and where it came close to losing messages."""
+    print(f"recorder: bag {recorder.output} closed", flush=True)
+    print(format_report(rows), flush=True)
+    lost = [r["topic"] for r in rows if r.get("missing")]
+    if lost:
+        print(f"recorder: frames missing on {', '.join(lost)}", file=sys.stderr, flush=True)
+    for stats in recorder.stats.values():
+        if (warning := stats.lag_warning(recorder.duration_s(), recorder.options.qos_depth)):
+            print(warning, file=sys.stderr, flush=True)
 
 
 def build_arg_parser() -> argparse.ArgumentParser:
@@ -567,14 +620,7 @@ def main(args: Sequence[str] | None = None) -> int:
         except Exception as err:  # after a write error the writer may fail in other ways: report it
             print(f"recorder: error: cannot finish bag {recorder.output}: {err}", file=sys.stderr, flush=True)
             return 2
-        print(f"recorder: bag {recorder.output} closed", flush=True)
-        print(format_report(rows), flush=True)
-        lost = [r["topic"] for r in rows if r.get("missing")]
-        if lost:
-            print(f"recorder: frames missing on {', '.join(lost)}", file=sys.stderr, flush=True)
-        for stats in recorder.stats.values():
-            if (warning := stats.lag_warning(recorder.duration_s(), recorder.options.qos_depth)):
-                print(warning, file=sys.stderr, flush=True)
+        print_report(recorder, rows)
         if code == exit_codes.FINISHED:
             exit_codes.arm_teardown_cut()       # the bag is whole: a hung ROS teardown is cut (exit 14)
     except SoulAOError as err:

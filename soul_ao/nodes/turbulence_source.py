@@ -111,17 +111,25 @@ class TurbulenceSourceNode(LoopNode):
         """Whether every array topic of the loop has a DDS reader of a node other than the loop's own.
 
         (By node name, not by count: a composed process serves its own readers without DDS, so
-        how many loop readers DDS sees depends on the composition. Reliable readers only: a
+        how many loop readers DDS sees depends on the composition; a recorder composed into this
+        process records the topics published here without a reader: the bus says whether it does. Reliable readers only: a
         best-effort observer, the live view, may match before the recorder and records nothing.)
         """
         from rclpy.qos import ReliabilityPolicy
 
         images = ("mirror_opd", "wfs_frame") if self.config.wfs.model == "pyramid" else ("mirror_opd",)
         topics = (*RECORDED_TOPICS, *(t for t in images if self.image_every))
-        return all(any(info.node_name not in LOOP_NODE_NAMES
-                       and info.qos_profile.reliability == ReliabilityPolicy.RELIABLE
-                       for info in self.get_subscriptions_info_by_topic(self.resolve_topic_name(t)))
-                   for t in topics)
+        def recorded(topic: str) -> bool:
+            resolved = self.resolve_topic_name(topic)
+            if self.bus is not None and resolved in self.bus.published:   # published in this process
+                return self.bus.recorded(resolved) or self.bus.recorder is None and dds_reader(resolved)
+            return dds_reader(resolved)
+
+        def dds_reader(resolved: str) -> bool:
+            return any(info.node_name not in LOOP_NODE_NAMES and info.qos_profile.reliability == ReliabilityPolicy.RELIABLE
+                       for info in self.get_subscriptions_info_by_topic(resolved))
+
+        return all(recorded(t) for t in topics)
 
     # --- parameters ------------------------------------------------------------------------------
     def validate_changes(self, changes: dict[str, Any], merged: dict[str, Any]) -> None:
