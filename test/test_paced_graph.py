@@ -134,3 +134,20 @@ def test_an_idle_node_at_realtime_priority_sleeps(cache_env, tmp_path, module, e
         except subprocess.TimeoutExpired:
             process.kill()
             process.wait(10)
+
+
+def test_realtime_source_stops_reading_positions_once_it_knows_where_the_loop_stands(cache_env):
+    """In real time the turbulence source needs the ASM's positions only to know its first frame:
+    after that it has no reader of them (a wake-up per frame saved); lock-step keeps its reader."""
+    d = domain()
+    readers = {}
+    for pacing in ("realtime", "lockstep"):
+        with LoopMonitor(["strehl"], namespace=NAMESPACE, domain_id=d) as monitor:
+            with LoopGraph(overrides=[*SMALL, "loop.frame_rate_hz=100"], pacing=pacing, namespace=NAMESPACE,
+                           domain_id=d, max_frames=100_000, env=cache_env) as graph:
+                assert monitor.wait_for("strehl", 100, 60), graph.report()
+                time.sleep(1.0)
+                infos = monitor.node.get_subscriptions_info_by_topic(f"{NAMESPACE}/actuator_positions")
+                readers[pacing] = sorted(i.node_name for i in infos)
+    assert readers["realtime"] == ["wfs_camera"], readers
+    assert readers["lockstep"] == ["turbulence_source", "wfs_camera"], readers

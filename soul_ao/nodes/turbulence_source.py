@@ -15,7 +15,8 @@ Pacing:
   counts as ``behind`` in the diagnostics and re-anchors the clock (no burst to catch up): the
   loop then runs slower than asked, and only slower, never differently.
 - ``realtime``: a timer at ``loop.frame_rate_hz`` publishes one frame per tick; a tick that comes
-  later than one frame period after its due time counts as a missed deadline.
+  later than one frame period after its due time counts as a missed deadline. The source reads
+  ``actuator_positions`` only until its first frame is known (a wake-up per frame saved).
 
 Start and rejoin: the first ``actuator_positions`` message seen (frame ``p``) sets the first frame
 published, ``max(0, p - d + 1)``; on a fresh loop that is 0 (the ASM's initial flat frames), after a
@@ -160,9 +161,18 @@ class TurbulenceSourceNode(LoopNode):
     def on_positions(self, frame: int, positions: np.ndarray, received_ns: int) -> None:
         if self.next_frame is None:
             self.start_at(max(0, frame - self.delay + 1))
+            if not self.lockstep:       # real time needs only the first (where the loop stands)
+                self.executor.create_task(self.stop_taking_positions)
         self.positions_seen = max(self.positions_seen, frame)
         if self.lockstep:
             self.release()
+
+    def stop_taking_positions(self) -> None:
+        """Real time: drop the DDS reader of ``actuator_positions`` once the start frame is known, so
+        that no frame costs this process a wake-up for a message it does not use."""
+        resolved = self.resolve_topic_name("actuator_positions")
+        for subscription in [s for s in self.subscriptions if s.topic_name == resolved]:
+            self.destroy_subscription(subscription)
 
     def start_at(self, frame: int) -> None:
         """Step the atmosphere (same seed) to ``frame`` and make it the next one published."""
