@@ -3,9 +3,10 @@
 The bag holds what the four nodes would have published, in the order they publish it, on the same
 topics (namespace ``/soul`` by default) and with the same message layouts:
 
-- loop topics, one message per frame: ``turbulence_opd``, ``turbulence_modes``, ``slopes``,
-  ``actuator_commands``, ``actuator_positions`` (frames ``0 .. d-1`` flat, then ``k + d``) and
-  ``asm_limits`` (``[stroke-clipped, force-clipped, loop opened]`` under the command's frame ``k``);
+- loop topics, one message per frame: ``turbulence_modes``, ``turbulence_variance``, ``slopes``,
+  ``actuator_commands``, ``actuator_positions`` (frames ``0 .. d-1`` flat, then ``k + d``),
+  ``asm_limits`` (``[stroke-clipped, force-clipped, loop opened]`` under the command's frame ``k``)
+  and ``turbulence_opd`` (every frame where the WFS reads the map, else as an image);
 - telemetry batches of ``telemetry.batch_frames`` consecutive frames: ``residual_modes``, ``strehl``
   (``[Marechal SR, residual rms nm]``), ``modal_measurement``, ``modal_command``, ``actuator_forces``;
 - decimated images every ``telemetry.image_every_frames`` frames: ``mirror_opd`` and, for the
@@ -41,6 +42,7 @@ from soul_ao.bag.writer import BagWriter, qos_profile
 from soul_ao.errors import BagError
 from soul_ao.frame_messages import FrameTracker, encode_cdr
 from soul_ao.loop import FrameResult, LockstepLoop, RunSummary
+from soul_ao.stages import needs_opd_map
 from soul_ao.nodes.recorder import REPORT_KEY, TopicStats, default_output
 
 #: custom_data key saying where the bag comes from (YAML: source, configuration, frames).
@@ -55,8 +57,8 @@ PARAMETER_EVENTS_DEPTH = 1000
 #: rcl_interfaces/msg/ParameterType values of the parameter kinds the nodes declare.
 _PARAMETER_TYPES = {bool: 1, int: 2, float: 3, str: 4}
 _DOUBLE_ARRAY, _STRING_ARRAY = 8, 9
-LOOP_TOPICS = ("turbulence_opd", "turbulence_modes", "slopes", "actuator_commands", "actuator_positions",
-               "asm_limits", "mirror_opd", "wfs_frame")
+LOOP_TOPICS = ("turbulence_opd", "turbulence_modes", "turbulence_variance", "slopes", "actuator_commands",
+               "actuator_positions", "asm_limits", "mirror_opd", "wfs_frame")
 TELEMETRY_TOPICS = ("residual_modes", "strehl", "modal_measurement", "modal_command", "actuator_forces")
 
 
@@ -147,6 +149,7 @@ class LoopRecording:
         config = loop.config
         self.image_every = config.telemetry.image_every_frames
         self.pyramid = config.wfs.model == "pyramid"
+        self.map_every_frame = needs_opd_map(loop.system)
         batch = config.telemetry.batch_frames
         self.batches = {name: _Batch(self, name, labels, batch) for name, labels in (
             ("residual_modes", ("modes",)), ("strehl", ("values",)), ("modal_measurement", ("modes",)),
@@ -278,7 +281,9 @@ class LoopRecording:
         """Write one frame as the nodes publish it: source, WFS, controller, then ASM."""
         k = result.frame
         turbulence, wfs, rtc, applied = result.turbulence, result.wfs, result.controller, result.applied
-        self.write_array("turbulence_opd", k, turbulence.opd_nm, ("rows", "columns"))
+        if self.map_every_frame or (self.image_every and k % self.image_every == 0):
+            self.write_array("turbulence_opd", k, turbulence.opd_nm, ("rows", "columns"))
+        self.write_array("turbulence_variance", k, turbulence.variance_nm2, ("values",))
         self.write_array("turbulence_modes", k, turbulence.modes_nm, ("modes",))
         self.write_array("slopes", k, wfs.slopes, ("slopes",))
         if wfs.detector_frame is not None and self.image_every and k % self.image_every == 0:

@@ -42,8 +42,27 @@ class TurbulenceFrame:
     """Output of the turbulence source for one frame."""
 
     frame: int
-    opd_nm: np.ndarray          # float32 (n_pixels, n_pixels), 0 outside the pupil
+    opd_nm: np.ndarray | None   # float32 (n_pixels, n_pixels), 0 outside the pupil (None: a WFS that needs no map)
     modes_nm: np.ndarray        # float32 (n_modes,), KL coefficients of the OPD
+    #: float32 (1,): the OPD's variance over the pupil (piston removed), nm^2: with the modes, the
+    #: fitting error (what lies beyond them) that a WFS which sees only the modes needs
+    variance_nm2: np.ndarray
+
+
+def opd_variance_nm2(opd_nm: np.ndarray, valid_index: np.ndarray) -> np.ndarray:
+    """The variance over the pupil pixels ``valid_index`` of an OPD map (piston removed), float64
+    arithmetic, as float32 (1,) (what travels): the mean square of the map beyond its piston."""
+    vector = opd_nm.reshape(-1).take(valid_index).astype(np.float64)
+    vector -= vector.sum() / vector.size            # piston removed (np.mean's arithmetic)
+    return np.array([vector @ vector / vector.size], dtype=np.float32)
+
+
+def needs_opd_map(system: SoulSystem) -> bool:
+    """Whether the WFS needs the turbulence's OPD map every frame: the pyramid and Shack-Hartmann
+    propagate it; the fast model works on the modes and the variance, unless the mirror is
+    mis-registered (the residual map's rms then needs the map: the mirror's shape is not all in the
+    modes' span)."""
+    return system.config.wfs.model != "fast" or system.wfs.misregistered
 
 
 class TurbulenceStage:
@@ -55,6 +74,7 @@ class TurbulenceStage:
 
     def __init__(self, system: SoulSystem) -> None:
         self.system = system
+        self.valid_index = np.flatnonzero(system.pupil.mask)
         self.atmosphere = make_atmosphere(system.config, system.pupil)
         self.daytime = system.config.disturbances.daytime.enabled
         self.vibrations = make_vibrations(system.config)
@@ -73,7 +93,7 @@ class TurbulenceStage:
             opd = self.atmosphere.opd_nm(np.float32)        # 0 outside the pupil
         if self.vibrations is not None:
             opd += self.vibration_opd_nm(frame)
-        return TurbulenceFrame(frame, opd, self.system.basis.project_map(opd))
+        return TurbulenceFrame(frame, opd, self.system.basis.project_map(opd), opd_variance_nm2(opd, self.valid_index))
 
     def vibration_opd_nm(self, frame: int) -> np.ndarray:
         """The vibration lines' OPD map at ``frame`` (float32; the modal coefficients follow by projection)."""
@@ -107,24 +127,26 @@ class WfsStage:
         self.rng = noise_rng(system.config.seed)
         self.valid_index = np.flatnonzero(system.pupil.mask)
         self.science_wavelength_nm = SCIENCE_BANDS_NM[system.config.science.band]
+        self.needs_map = needs_opd_map(system)
 
     def measure(self, turbulence: TurbulenceFrame, positions_nm: np.ndarray) -> WfsFrame:
         """Measure one frame; ``positions_nm`` is the mirror of the same frame (float32 from the ASM)."""
         wfs, mask = self.system.wfs, self.system.pupil.mask
-        if turbulence.opd_nm.shape != mask.shape:
-            raise ShapeError(f"turbulence OPD map: expected shape {mask.shape}, got {turbulence.opd_nm.shape}")
+        if self.needs_map and (turbulence.opd_nm is None or turbulence.opd_nm.shape != mask.shape):
+            got = None if turbulence.opd_nm is None else turbulence.opd_nm.shape
+            raise ShapeError(f"turbulence OPD map: expected shape {mask.shape}, got {got}")
         positions = np.asarray(positions_nm, dtype=np.float32)
         turbulence_modes = turbulence.modes_nm.astype(np.float64)
         residual_modes = wfs.residual_modes(turbulence_modes, positions)
         residual32 = transported(residual_modes)
-        vector = turbulence.opd_nm.reshape(-1).take(self.valid_index).astype(np.float64)   # = opd[mask]
         if wfs.misregistered:   # the mirror's shape is not all in the modes' span: the residual map's rms
+            vector = turbulence.opd_nm.reshape(-1).take(self.valid_index).astype(np.float64)   # = opd[mask]
             vector -= 2.0 * wfs.asm.surface32_nm(positions).astype(np.float64)
-            inside = residual_modes
-        else:
-            inside = turbulence_modes
-        vector -= vector.sum() / vector.size            # piston removed (np.mean's arithmetic)
-        fitting = max(float(vector @ vector) / vector.size - float(inside @ inside), 0.0)
+            vector -= vector.sum() / vector.size        # piston removed (np.mean's arithmetic)
+            variance, inside = float(vector @ vector) / vector.size, residual_modes
+        else:                   # what the turbulence has beyond the modes is the fitting error
+            variance, inside = float(turbulence.variance_nm2[0]), turbulence_modes
+        fitting = max(variance - float(inside @ inside), 0.0)
         rms = float(np.sqrt(residual_modes @ residual_modes + fitting))
         if wfs.model == "fast":         # the linear model works on the residual's modal coefficients
             sensed = residual32 if wfs.optical_gain is None \
@@ -194,6 +216,7 @@ class DaytimeDisturbance:
 
     def __init__(self, system: SoulSystem) -> None:
         self.system = system
+        self.valid_index = np.flatnonzero(system.pupil.mask)
         self.atmosphere = make_atmosphere(system.config, system.pupil)
         n = system.config.disturbances.daytime.n_modes or system.basis.n_modes
         self.n_modes = n

@@ -53,8 +53,11 @@ def _turbulence_source(c: SoulConfig) -> dict[str, Any]:
         ],
         "inputs": [("actuator_positions", f"({a},) actuators", "lockstep: frame k is published once positions of "
                     "frame k were seen")],
-        "outputs": [("turbulence_opd", f"({n}, {n}) rows, columns", "nm OPD, 0 outside the pupil, every frame"),
-                    ("turbulence_modes", f"({m},) modes", "nm rms OPD per KL mode, every frame")],
+        "outputs": [("turbulence_opd", f"({n}, {n}) rows, columns", "nm OPD, 0 outside the pupil, every frame "
+                     f"(fast model, mirror registered: every {c.telemetry.image_every_frames} frames)"),
+                    ("turbulence_modes", f"({m},) modes", "nm rms OPD per KL mode, every frame"),
+                    ("turbulence_variance", "(1,) values", "nm^2: variance of the OPD over the pupil, piston "
+                     "removed, every frame")],
     }
 
 
@@ -72,8 +75,10 @@ def _wfs_camera(c: SoulConfig) -> dict[str, Any]:
             ("read_noise_e", "double", _fmt(c.detector.read_noise_e), "detector read noise [e- rms] (live)"),
             ("excess_noise", "bool", _fmt(c.detector.excess_noise), "EMCCD excess noise on (live)"),
         ],
-        "inputs": [("turbulence_opd", f"({n}, {n}) rows, columns", "frame k"),
+        "inputs": [("turbulence_opd", f"({n}, {n}) rows, columns", "frame k (not read by the fast model with "
+                    "the mirror registered)"),
                    ("turbulence_modes", f"({m},) modes", "frame k"),
+                   ("turbulence_variance", "(1,) values", "frame k"),
                    ("actuator_positions", f"({a},) actuators", "frame k: the shape held during frame k")],
         "outputs": outputs,
     }

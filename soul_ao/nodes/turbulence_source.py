@@ -1,7 +1,11 @@
 """``turbulence_source``: the frozen-flow atmosphere, and the loop's frame clock.
 
-Publishes ``turbulence_opd`` (rows, columns; nm OPD, 0 outside the pupil) and ``turbulence_modes``
-(modes; nm) for frame ``k``, from :class:`soul_ao.stages.TurbulenceStage`.
+Publishes for frame ``k``, from :class:`soul_ao.stages.TurbulenceStage`: ``turbulence_modes``
+(modes; nm), ``turbulence_variance`` (1 value: the OPD's variance over the pupil, piston removed,
+nm^2; with the modes it gives the fitting error) and ``turbulence_opd`` (rows, columns; nm OPD, 0
+outside the pupil): every frame when the WFS needs the map (pyramid, Shack-Hartmann, a
+mis-registered mirror: :func:`soul_ao.stages.needs_opd_map`), else every
+``telemetry.image_every_frames`` frames, as an image (the fast model sees the modes and the variance).
 
 Pacing:
 
@@ -46,10 +50,10 @@ import numpy as np
 
 from soul_ao.errors import ParameterError
 from soul_ao.nodes.base import LoopNode, run_node
-from soul_ao.stages import TurbulenceFrame, TurbulenceStage
+from soul_ao.stages import TurbulenceFrame, TurbulenceStage, needs_opd_map
 
 #: The loop's array topics (images apart), each of which a recorder must read before frame 0.
-RECORDED_TOPICS = ("turbulence_opd", "turbulence_modes", "slopes", "actuator_commands", "actuator_positions",
+RECORDED_TOPICS = ("turbulence_opd", "turbulence_modes", "turbulence_variance", "slopes", "actuator_commands", "actuator_positions",
                    "asm_limits", "residual_modes", "strehl", "modal_measurement", "modal_command", "actuator_forces")
 #: Names of the loop's own nodes (their readers are not an audience).
 LOOP_NODE_NAMES = ("turbulence_source", "wfs_camera", "controller", "asm")
@@ -73,6 +77,9 @@ class TurbulenceSourceNode(LoopNode):
         self.opd_shape = (n, n)
         self.array_publisher("turbulence_opd")
         self.array_publisher("turbulence_modes")
+        self.array_publisher("turbulence_variance")
+        #: whether the WFS reads the OPD map every frame (else it is an image, every image_every frames)
+        self.map_every_frame = needs_opd_map(self.system)
         self.positions_seen = -1
         self.next_frame: int | None = None
         self.ready: TurbulenceFrame | None = None
@@ -196,7 +203,9 @@ class TurbulenceSourceNode(LoopNode):
         started = time.perf_counter()
         frame = self.ready
         assert frame is not None
-        self.publish_array("turbulence_opd", frame.frame, frame.opd_nm, ("rows", "columns"))
+        if self.map_every_frame or self.image_due(frame.frame):
+            self.publish_array("turbulence_opd", frame.frame, frame.opd_nm, ("rows", "columns"))
+        self.publish_array("turbulence_variance", frame.frame, frame.variance_nm2, ("values",))
         self.publish_array("turbulence_modes", frame.frame, frame.modes_nm, ("modes",))
         self.frame_done(frame.frame, started)
         self.next_frame = frame.frame + 1

@@ -1,6 +1,8 @@
 """``wfs_camera``: the wavefront sensor and its detector (pyramid, Shack-Hartmann or the fast model).
 
-Inputs: ``turbulence_opd`` and ``turbulence_modes`` of frame ``k`` (turbulence_source) and
+Inputs: ``turbulence_modes``, ``turbulence_variance`` and (pyramid, Shack-Hartmann, a
+mis-registered mirror: :func:`soul_ao.stages.needs_opd_map`) ``turbulence_opd`` of frame ``k``
+(turbulence_source) and
 ``actuator_positions`` of frame ``k`` (asm: the shape held during frame ``k``, the command of frame
 ``k - d``). Outputs for frame ``k``, from :class:`soul_ao.stages.WfsStage`: ``slopes`` (loop topic,
 every frame); telemetry in batches of ``telemetry.batch_frames`` frames: ``residual_modes`` (true
@@ -32,8 +34,6 @@ from soul_ao.errors import ParameterError
 from soul_ao.nodes.base import FrameBuffer, LoopNode, run_node
 from soul_ao.stages import TurbulenceFrame, WfsStage
 
-INPUTS = ("opd", "modes", "positions")
-
 
 class WfsCameraNode(LoopNode):
     NODE_NAME = "wfs_camera"
@@ -56,11 +56,14 @@ class WfsCameraNode(LoopNode):
         self.pyramid = self.config.wfs.model == "pyramid"
         if self.pyramid:
             self.array_publisher("wfs_frame")
-        self.buffer = FrameBuffer(INPUTS)
+        self.turbulence_inputs = ("modes", "variance", *(("opd",) if self.stage.needs_map else ()))
+        self.buffer = FrameBuffer((*self.turbulence_inputs, "positions"))
         self.next_frame: int | None = None
         self.stamps: dict[int, int] = {}
-        self.subscribe_array("turbulence_opd", (n, n), lambda f, a, r: self.on_input("opd", f, a, r))
+        if self.stage.needs_map:
+            self.subscribe_array("turbulence_opd", (n, n), lambda f, a, r: self.on_input("opd", f, a, r))
         self.subscribe_array("turbulence_modes", (n_modes,), lambda f, a, r: self.on_input("modes", f, a, r))
+        self.subscribe_array("turbulence_variance", (1,), lambda f, a, r: self.on_input("variance", f, a, r))
         self.subscribe_array("actuator_positions", (self.system.asm.n_actuators,),
                              lambda f, a, r: self.on_input("positions", f, a, r))
         self.get_logger().info(f"WFS camera ready ({self.config.wfs.model} model, {self.pacing})")
@@ -89,7 +92,7 @@ class WfsCameraNode(LoopNode):
         if self.next_frame is not None and frame < self.next_frame and not (name == "positions" and not self.lockstep):
             return                                          # already measured (a re-sent history frame)
         self.buffer.put(name, frame, array)
-        if name == "opd":
+        if name == "modes":
             self.stamps[frame] = received_ns
         if self.lockstep:
             self.run_lockstep()
@@ -113,13 +116,14 @@ class WfsCameraNode(LoopNode):
     def run_realtime(self) -> None:
         while True:
             if self.next_frame is None:
-                first = self.buffer.first_complete(("opd", "modes"))
+                first = self.buffer.first_complete(self.turbulence_inputs)
                 if first is None or not self.buffer.data["positions"]:
                     return
                 self.begin(first)
             k = self.next_frame
-            if not self.buffer.complete(k, ("opd", "modes")):
-                newer = [f for f in self.buffer.data["opd"] if f > k and f in self.buffer.data["modes"]]
+            if not self.buffer.complete(k, self.turbulence_inputs):
+                newer = [f for f in self.buffer.data["modes"] if f > k
+                         and all(f in self.buffer.data[name] for name in self.turbulence_inputs)]
                 if not newer:
                     return
                 self.missed += min(newer) - k                  # frames that never came
@@ -147,8 +151,9 @@ class WfsCameraNode(LoopNode):
     def measure(self, k: int, positions: np.ndarray) -> None:
         started = time.perf_counter()
         self.apply_pending(k)
-        turbulence = TurbulenceFrame(k, self.buffer.pop("opd", k), self.buffer.pop("modes", k))
-        self.buffer.drop_before(k + 1, ("opd", "modes"))
+        turbulence = TurbulenceFrame(k, self.buffer.pop("opd", k) if self.stage.needs_map else None,
+                                     self.buffer.pop("modes", k), self.buffer.pop("variance", k))
+        self.buffer.drop_before(k + 1, self.turbulence_inputs)
         self.stamps.pop(k, None)
         result = self.stage.measure(turbulence, positions)
         self.publish_array("slopes", k, result.slopes, ("slopes",))
