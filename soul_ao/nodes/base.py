@@ -573,8 +573,7 @@ def run_nodes(node_classes: Sequence[type[LoopNode]], args: Sequence[str] | None
         for node in nodes:
             node.flush_telemetry()                  # (nothing left after max_frames)
             node.wait_all_acked(timeout_s=1.0 if stop_signal else 2.0)
-        if recorder is not None:
-            executor.spin_once(timeout_sec=0.05)    # the last events and diagnostics, to the recorder's readers
+        if recorder is not None:                    # (the last events came by DDS: its readers drain them)
             if not recorder.close():
                 code = exit_codes.ERROR
         nodes[0].get_logger().info("run complete: every frame published; leaving ROS")

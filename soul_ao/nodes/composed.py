@@ -41,8 +41,8 @@ def main(args: list[str] | None = None) -> int:
     unknown = [n for n in names if n not in LOOP_NODE_CLASSES]
     if unknown or not names:
         known = [*LOOP_NODE_CLASSES, RECORDER]
-        print(f"composed: error: {SoulAOError(f'unknown loop node(s) {unknown}; known: {known}' if unknown else 'no loop node named')}",
-              file=sys.stderr)
+        problem = f"unknown loop node(s) {unknown}; known: {known}" if unknown else "no loop node named"
+        print(f"composed: error: {SoulAOError(problem)}", file=sys.stderr)
         return 2
     return run_nodes([LOOP_NODE_CLASSES[n] for n in names], [argv[0], *argv[ros_at:]], with_recorder=with_recorder)
 

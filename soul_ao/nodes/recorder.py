@@ -135,7 +135,8 @@ class TopicStats:
                 out_of_order=t.out_of_order,
             )
         if self.recorded:
-            out.update(delivery_lag_ms=round(self.delivery_lag_ns * 1e-6, 3), take_lag_ms=round(self.take_lag_ns * 1e-6, 3))
+            out.update(delivery_lag_ms=round(self.delivery_lag_ns * 1e-6, 3),
+                       take_lag_ms=round(self.take_lag_ns * 1e-6, 3))
         return out
 
     def lag_warning(self, duration_s: float, qos_depth: int) -> str | None:

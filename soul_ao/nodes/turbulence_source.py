@@ -53,8 +53,8 @@ from soul_ao.nodes.base import LoopNode, run_node
 from soul_ao.stages import TurbulenceFrame, TurbulenceStage, needs_opd_map
 
 #: The loop's array topics (images apart), each of which a recorder must read before frame 0.
-RECORDED_TOPICS = ("turbulence_opd", "turbulence_modes", "turbulence_variance", "slopes", "actuator_commands", "actuator_positions",
-                   "asm_limits", "residual_modes", "strehl", "modal_measurement", "modal_command", "actuator_forces")
+RECORDED_TOPICS = ("turbulence_opd", "turbulence_modes", "turbulence_variance", "slopes", "actuator_commands",
+                   "actuator_positions", "asm_limits", "residual_modes", "strehl", "modal_measurement", "modal_command", "actuator_forces")
 #: Names of the loop's own nodes (their readers are not an audience).
 LOOP_NODE_NAMES = ("turbulence_source", "wfs_camera", "controller", "asm")
 
@@ -120,7 +120,8 @@ class TurbulenceSourceNode(LoopNode):
 
         (By node name, not by count: a composed process serves its own readers without DDS, so
         how many loop readers DDS sees depends on the composition; a recorder composed into this
-        process records the topics published here without a reader: the bus says whether it does. Reliable readers only: a
+        process records the topics published here without a reader: the bus says whether it does.
+        Reliable readers only: a
         best-effort observer, the live view, may match before the recorder and records nothing.)
         """
         from rclpy.qos import ReliabilityPolicy
