@@ -53,16 +53,23 @@ def alive(pid: int) -> bool:
     return True
 
 
-def test_up_runs_n_frames_and_leaves_nothing_running(env, tmp_path):
-    done = subprocess.run(soul_ao("up", "--namespace", NAMESPACE, "--frames", "300", "--period", "0.5", *overrides()),
-                          env=env, cwd=tmp_path,
-                          capture_output=True, text=True, timeout=120)
-    assert done.returncode == 0, done.stdout + done.stderr
-    assert "done: 300 frames" in done.stdout
-    assert "calibration: interaction loaded from the cache" in done.stderr          # built by the fixture
-    assert "not in the cache" not in done.stderr
-    pids = [int(p) for p in re.findall(r"\(pid (\d+)\)", done.stderr)]
-    assert len(pids) == 4 and not any(alive(p) for p in pids)
+@pytest.mark.parametrize("compose, processes", [("none", 4), ("two", 2)])
+def test_up_runs_n_frames_and_leaves_nothing_running(env, tmp_path, compose, processes):
+    """Composed too: up's finish check counts the loop nodes a composed process hosts (it once
+    compared node names with ``turbulence_source+wfs_camera`` and printed the last frame forever)."""
+    with running_up(env, tmp_path, "--frames", "300", "--compose", compose) as up:
+        try:
+            out, err = up.communicate(timeout=120)
+        except subprocess.TimeoutExpired:
+            up.send_signal(signal.SIGINT)
+            out, err = up.communicate(timeout=60)
+            pytest.fail(f"up --compose {compose} --frames 300 did not exit by itself within 120 s:\n{out[-2000:]}")
+    assert up.returncode == 0, out + err
+    assert "done: 300 frames" in out
+    assert "calibration: interaction loaded from the cache" in err          # built by the fixture
+    assert "not in the cache" not in err
+    pids = [int(p) for p in re.findall(r"\(pid (\d+)\)", err)]
+    assert len(pids) == processes and not any(alive(p) for p in pids)
 
 
 def read_until(stream, pattern: str, timeout_s: float) -> list[str]:
@@ -162,6 +169,10 @@ def test_sigint_while_recording_prints_the_summary_and_the_recorders_report(env,
     # nothing lost at Ctrl-C: the WFS's last partial telemetry batch reached the bag, frame for frame
     frames = {m.group(1): int(m.group(2)) for m in re.finditer(rf"^{NAMESPACE}/(\w+)\s+\d+\s+(\d+)\s", report, re.M)}
     assert frames["strehl"] == frames["residual_modes"] == frames["slopes"], frames
+    # the summary counts the frames the loop ran until it stopped, as many as the bag holds (it once
+    # took the monitor's last status frame before stopping the nodes: "2100 frames" for 2636 recorded)
+    summary = int(re.search(r"^stopped by SIGINT: (\d+) frames", out, re.M).group(1))
+    assert summary == frames["strehl"], (summary, frames)
 
 
 def test_gateway_answers_and_a_second_one_in_the_same_domain_keeps_its_socket(tmp_path):

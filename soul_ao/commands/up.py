@@ -441,7 +441,7 @@ def main(args: argparse.Namespace) -> int:
                 print(f"live view: {line} (Foxglove: Open connection > Foxglove WebSocket; layout "
                       "config/foxglove_layout.json)", flush=True)
             dead = [(n, rc) for n, rc in graph.poll()]
-            finished = {n for n, rc in dead if rc in exit_codes.FINISHED_CODES}
+            finished = finished_loop_nodes(graph, dead)
             if args.frames and finished >= set(LOOP_NODES):       # the recorder is stopped below
                 how = "done"
                 break
@@ -481,11 +481,14 @@ def main(args: argparse.Namespace) -> int:
         print(f"soul-ao up: {stop}: stopping the nodes", file=sys.stderr)
     finally:
         elapsed = time.monotonic() - started
+        # The nodes first, the monitor still listening: a node stopped by a signal publishes the frames
+        # of its last telemetry batch as it stops, and the loop ran on while up was being stopped.
+        codes = graph.stop()
         diag_final: dict[str, dict[str, Any]] = {}
         events: list[dict[str, Any]] = []
         if monitor is not None:
-            if "strehl" in monitor.last:
-                frame, values = monitor.last["strehl"]
+            if (last := settled_last(monitor, "strehl")) is not None:
+                frame, values = last
                 last_values, last_frame_seen = (float(values[0]), float(values[1])), frame
             with monitor._lock:
                 diag_final = {n: dict(d) for n, d in monitor.diagnostics.items()}
@@ -494,7 +497,6 @@ def main(args: argparse.Namespace) -> int:
             gateway.close()
         if monitor is not None:
             monitor.close()
-        codes = graph.stop()
         frames = args.frames if how == "done" else (None if last_frame_seen is None else last_frame_seen + 1)
         print("\n".join(summary_lines(how=how, frames=frames, seconds=elapsed, rate_asked_hz=rate,
                                       pacing=args.pacing, last=last_values, band=config.science.band,
@@ -518,6 +520,25 @@ def main(args: argparse.Namespace) -> int:
             print(f"soul-ao up: could not stop {', '.join(left)}", file=sys.stderr)
             status = 1
     return status
+
+
+def settled_last(monitor: Any, topic: str, quiet_s: float = 0.3, timeout_s: float = 3.0) -> tuple[int, Any] | None:
+    """The last frame of ``topic`` once the monitor has taken what is in its queue (nothing new for
+    ``quiet_s``, at most ``timeout_s``): after the nodes stopped, their last telemetry batch."""
+    deadline = time.monotonic() + timeout_s
+    last, since = monitor.last.get(topic), time.monotonic()
+    while time.monotonic() < deadline and time.monotonic() - since < quiet_s:
+        time.sleep(0.05)
+        if (now := monitor.last.get(topic)) is not last:
+            last, since = now, time.monotonic()
+    return last
+
+
+def finished_loop_nodes(graph: Any, dead: Sequence[tuple[str, int]]) -> set[str]:
+    """The loop nodes whose process has exited having finished its run: a composed process
+    (``turbulence_source+wfs_camera``) stands for each node it hosts."""
+    return {name for process, rc in dead if rc in exit_codes.FINISHED_CODES
+            for name in (graph.node(process).hosted or (process,))}
 
 
 def view_parameters(args: argparse.Namespace) -> dict[str, Any]:
