@@ -354,7 +354,8 @@ class LoopMonitor:
         self.context = Context()
         rclpy.init(context=self.context, domain_id=domain_id, args=[],
                    signal_handler_options=SignalHandlerOptions.NO)
-        self.node = rclpy.create_node("soul_ao_monitor", context=self.context, start_parameter_services=False)
+        self.node = rclpy.create_node("soul_ao_monitor", context=self.context, namespace=self.namespace or "/",
+                                      start_parameter_services=False)
         import json
 
         def array_callback(topic: str) -> Any:

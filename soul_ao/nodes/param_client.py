@@ -155,9 +155,10 @@ def _parameter_message(name: str, value: Any, type_id: int | None) -> Any:
 
 class Participant:
     """One DDS participant of this process: an rclpy context, a node (no parameter services, no
-    rosout) and the executor that spins it."""
+    rosout) and the executor that spins it. The node sits in the graph's ``namespace``, so that two
+    graphs in one domain (``/a``, ``/b``) do not give ``ros2 node list`` two nodes of one name."""
 
-    def __init__(self, name: str, domain_id: int | None = None) -> None:
+    def __init__(self, name: str, domain_id: int | None = None, namespace: str = "/") -> None:
         import rclpy
         from rclpy.context import Context
         from rclpy.executors import SingleThreadedExecutor
@@ -166,7 +167,8 @@ class Participant:
         self.started = time.monotonic()
         self.context = Context()
         rclpy.init(context=self.context, domain_id=domain_id, args=[], signal_handler_options=SignalHandlerOptions.NO)
-        self.node = rclpy.create_node(name, context=self.context, start_parameter_services=False, enable_rosout=False)
+        self.node = rclpy.create_node(name, context=self.context, namespace=namespace or "/",
+                                      start_parameter_services=False, enable_rosout=False)
         self.executor = SingleThreadedExecutor(context=self.context)
         self.executor.add_node(self.node)
 
@@ -191,6 +193,7 @@ class ParamClient:
     def __init__(self, node: str, *, namespace: str = "/soul", domain_id: int | None = None,
                  timeout_s: float = SERVICE_TIMEOUT_S, shared: Participant | None = None) -> None:
         self.target = node if node.startswith("/") else f"{namespace.rstrip('/')}/{node}"
+        self.namespace = namespace
         self.timeout_s = timeout_s
         self.domain_id = domain_id
         self.timings: dict[str, float] = {}
@@ -211,7 +214,8 @@ class ParamClient:
         types = {"get_parameters": GetParameters, "set_parameters": SetParameters,
                  "set_parameters_atomically": SetParametersAtomically, "list_parameters": ListParameters,
                  "describe_parameters": DescribeParameters}
-        participant = shared if shared is not None else Participant("soul_ao_param_client", self.domain_id)
+        participant = shared if shared is not None else \
+            Participant("soul_ao_param_client", self.domain_id, self.namespace)
         # All clients at once: their endpoints are announced to the node in one discovery round.
         clients = {name: participant.node.create_client(kind, f"{self.target}/{name}") for name, kind in types.items()}
         self._tried.append((participant, clients))
@@ -465,7 +469,7 @@ class ParamHub:
         import threading
 
         self.namespace, self.domain_id = namespace, domain_id
-        self.participant = Participant(name, domain_id)
+        self.participant = Participant(name, domain_id, namespace)
         self._clients: dict[str, ParamClient] = {}
         self.lock = threading.Lock()
         for node in nodes:
@@ -479,7 +483,7 @@ class ParamHub:
         """The client of ``node`` (made once), with what it learnt of the node forgotten."""
         target = self.target(node)
         if target not in self._clients:
-            self._clients[target] = ParamClient(target, shared=self.participant)
+            self._clients[target] = ParamClient(target, namespace=self.namespace, shared=self.participant)
         client = self._clients[target]
         client.timeout_s = timeout_s
         client.forget()
