@@ -54,6 +54,19 @@ MESSAGE_TYPE = "std_msgs/msg/Float32MultiArray"
 FRAME_LABEL_PREFIX = "frame="
 _FRAME_LABEL = re.compile(r"frame=(0|[1-9][0-9]*)\Z")
 
+#: Frames of history every array topic's writer keeps for a reader that matches late (transient-local):
+#: a restarted node rejoins from them, a recorder that matched a writer late records from frame 0.
+#: Counted in frames, not messages, so that what a late viewer (``ros2 topic echo --once``) gets
+#: first is at most this many frames old on every topic: loop topics, telemetry batches and images.
+HISTORY_FRAMES = 100
+
+
+def history_depth(frames_per_message: int) -> int:
+    """Messages a writer keeps to hold :data:`HISTORY_FRAMES` frames, when each message holds (a batch)
+    or stands for (an image every N frames) ``frames_per_message`` frames."""
+    return max(1, -(-HISTORY_FRAMES // max(int(frames_per_message), 1)))
+
+
 #: CDR encapsulation headers (representation id, options): little- and big-endian plain CDR.
 CDR_LE_HEADER = b"\x00\x01\x00\x00"
 CDR_BE_HEADER = b"\x00\x00\x00\x00"

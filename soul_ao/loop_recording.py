@@ -39,7 +39,7 @@ import yaml
 from soul_ao.bag import schemas
 from soul_ao.bag.writer import BagWriter, qos_profile
 from soul_ao.errors import BagError
-from soul_ao.frame_messages import FrameTracker, encode_cdr
+from soul_ao.frame_messages import FrameTracker, encode_cdr, history_depth
 from soul_ao.loop import FrameResult, LockstepLoop, RunSummary
 from soul_ao.nodes.recorder import REPORT_KEY, TopicStats, default_output
 
@@ -48,8 +48,9 @@ SOURCE_KEY = "soul_ao.loop_recording"
 STRING = "std_msgs/msg/String"
 PARAMETER_EVENT = "rcl_interfaces/msg/ParameterEvent"
 PARAMETER_EVENTS_TOPIC = "/parameter_events"
-#: History depths the graph's writers offer (soul_ao.nodes.base): loop topics, events, diagnostics.
-LOOP_HISTORY_DEPTH, TELEMETRY_HISTORY_FRAMES, EVENTS_DEPTH, DIAGNOSTICS_DEPTH = 100, 2000, 100, 10
+#: History depths the graph's writers offer (soul_ao.nodes.base): events, diagnostics (array topics:
+#: soul_ao.frame_messages.history_depth).
+EVENTS_DEPTH, DIAGNOSTICS_DEPTH = 100, 10
 #: rclpy's parameter-events publisher: reliable, keep-last 1000, volatile.
 PARAMETER_EVENTS_DEPTH = 1000
 #: rcl_interfaces/msg/ParameterType values of the parameter kinds the nodes declare.
@@ -151,13 +152,13 @@ class LoopRecording:
         self.batches = {name: _Batch(self, name, labels, batch) for name, labels in (
             ("residual_modes", ("modes",)), ("strehl", ("values",)), ("modal_measurement", ("modes",)),
             ("modal_command", ("modes",)), ("actuator_forces", ("actuators",)))}
-        telemetry_depth = max(LOOP_HISTORY_DEPTH, -(-TELEMETRY_HISTORY_FRAMES // batch))
         latched = dict(durability="transient_local")
         for name in LOOP_TOPICS:
             if name != "wfs_frame" or self.pyramid:
-                self._declare(self.topic(name), schemas.FLOAT32_MULTI_ARRAY, depth=LOOP_HISTORY_DEPTH, **latched)
+                every = self.image_every if name in ("mirror_opd", "wfs_frame") else 1
+                self._declare(self.topic(name), schemas.FLOAT32_MULTI_ARRAY, depth=history_depth(every), **latched)
         for name in TELEMETRY_TOPICS:
-            self._declare(self.topic(name), schemas.FLOAT32_MULTI_ARRAY, depth=telemetry_depth, **latched)
+            self._declare(self.topic(name), schemas.FLOAT32_MULTI_ARRAY, depth=history_depth(batch), **latched)
         self._declare(self.topic("loop_events"), STRING, depth=EVENTS_DEPTH, **latched)
         self._declare(self.topic("loop_diagnostics"), STRING, depth=DIAGNOSTICS_DEPTH, **latched)
         self._declare(PARAMETER_EVENTS_TOPIC, PARAMETER_EVENT, depth=PARAMETER_EVENTS_DEPTH)

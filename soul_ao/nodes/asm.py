@@ -31,6 +31,7 @@ import numpy as np
 
 from soul_ao.config import LIMIT_ACTIONS
 from soul_ao.errors import ParameterError
+from soul_ao.frame_messages import history_depth
 from soul_ao.nodes.base import LoopNode, run_node
 from soul_ao.stages import AsmStage, MirrorFrame
 
@@ -49,8 +50,9 @@ class AsmNode(LoopNode):
         self.declare_live("mirror_opd_every", self.image_every, "publish mirror_opd every N frames (0 = never)")
         self.mirror_opd_every = self.image_every
         self.start_parameter_callbacks()
-        for topic in ("actuator_positions", "mirror_opd", "asm_limits"):
+        for topic in ("actuator_positions", "asm_limits"):
             self.array_publisher(topic)
+        self.array_publisher("mirror_opd", history_depth(self.image_every))     # one image stands for `every` frames
         self.forces_batch = self.telemetry_publisher("actuator_forces", (self.system.asm.n_actuators,),
                                                      ("actuators",))
         self.commands: dict[int, np.ndarray] = {}

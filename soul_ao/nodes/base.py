@@ -48,7 +48,7 @@ import numpy as np
 
 from soul_ao.config import SoulConfig, load_config
 from soul_ao.errors import NonFiniteError, ShapeError, SoulAOError
-from soul_ao.frame_messages import decode_frames, encode_cdr
+from soul_ao.frame_messages import HISTORY_FRAMES, decode_frames, encode_cdr, history_depth
 from soul_ao.nodes import exit_codes
 from soul_ao.nodes.intra_process import IntraProcessBus, LocalSubscription
 
@@ -63,11 +63,10 @@ from rclpy.task import Future
 from std_msgs.msg import Float32MultiArray, String
 
 PACING_MODES = ("lockstep", "realtime")
-#: Messages each publisher keeps (and hands to a late-joining subscriber): the slack a slow subscriber
-#: (recorder, monitor) has before a reliable keep-last publisher overwrites what it has not taken yet.
-LOOP_HISTORY_DEPTH = 100
-#: Frames of history each telemetry writer keeps at least (whatever the batch size).
-TELEMETRY_HISTORY_FRAMES = 2000
+#: Messages each loop-topic publisher keeps (and hands to a late-joining subscriber): the slack a slow
+#: subscriber (recorder, monitor) has before a reliable keep-last publisher overwrites what it has not
+#: taken yet. Telemetry and image writers keep as many frames (fewer messages: :func:`history_depth`).
+LOOP_HISTORY_DEPTH = HISTORY_FRAMES
 #: QoS of every loop topic (see the module docstring for why transient-local).
 LOOP_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=LOOP_HISTORY_DEPTH, reliability=ReliabilityPolicy.RELIABLE,
                       durability=DurabilityPolicy.TRANSIENT_LOCAL)
@@ -281,10 +280,12 @@ class LoopNode(Node):
     def telemetry_publisher(self, topic: str, shape: tuple[int, ...], labels: Sequence[str]) -> "TelemetryBatch":
         """A telemetry topic: frames of ``shape`` published in batches of ``telemetry.batch_frames``.
 
-        Its writer keeps the last :data:`TELEMETRY_HISTORY_FRAMES` frames at least (in batches), so
-        a recorder whose reader matched late still records the run from its first frame.
+        Its writer keeps the last :data:`~soul_ao.frame_messages.HISTORY_FRAMES` frames (in batches),
+        as a loop topic's does: a late viewer's first batch is recent (it was 2000 frames and more:
+        ``ros2 topic echo --once`` printed frame 0 of a run 20 s old). The recorder needs no more:
+        ``wait_for_recorder`` holds frame 0 until it reads every topic.
         """
-        self.array_publisher(topic, max(LOOP_HISTORY_DEPTH, -(-TELEMETRY_HISTORY_FRAMES // self.batch_frames)))
+        self.array_publisher(topic, history_depth(self.batch_frames))
         batch = TelemetryBatch(self, topic, shape, labels, self.batch_frames)
         self._telemetry.append(batch)
         return batch

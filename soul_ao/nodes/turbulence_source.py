@@ -23,8 +23,9 @@ node's topics has ``n`` subscribers (the WFS and ``n - 1`` observers: a recorder
 that they see the loop from frame 0 (``LoopGraph(observers=...)`` sets it). With
 ``wait_for_recorder`` (``LoopGraph(with_recorder=True)`` sets it) the first frame is also held until
 every array topic of the loop has a reader of a node other than the loop's own (:data:`RECORDED_TOPICS`): the
-recorder discovers each node on its own schedule (DDS discovery can take seconds), and a loop topic's
-writer keeps only its last 100 frames for a reader that comes late.
+recorder discovers each node on its own schedule (DDS discovery can take seconds), and a topic's
+writer keeps only its last 100 frames for a reader that comes late. Held longer than
+:data:`AUDIENCE_REPORT_S`, the node logs what it waits for, topic by topic, and who publishes each.
 
 Live parameters: ``seeing_arcsec`` (double, ", at 500 nm), ``wind_speed_m_s`` and
 ``wind_direction_deg`` (double arrays, one value per layer).
@@ -47,6 +48,8 @@ RECORDED_TOPICS = ("turbulence_opd", "turbulence_modes", "slopes", "actuator_com
                    "asm_limits", "residual_modes", "strehl", "modal_measurement", "modal_command", "actuator_forces")
 #: Names of the loop's own nodes (their readers are not an audience).
 LOOP_NODE_NAMES = ("turbulence_source", "wfs_camera", "controller", "asm")
+#: Seconds frame 0 may be held before the node says what it waits for (then again every as many).
+AUDIENCE_REPORT_S = 5.0
 
 
 class TurbulenceSourceNode(LoopNode):
@@ -76,6 +79,7 @@ class TurbulenceSourceNode(LoopNode):
         self.wait_for_subscribers = int(self.declare_parameter("wait_for_subscribers", 1).value)
         self.wait_for_recorder = bool(self.declare_parameter("wait_for_recorder", False).value)
         self.audience_ready = self.wait_for_subscribers <= 0 and not self.wait_for_recorder
+        self._audience_said = time.monotonic()
         self.get_logger().info(f"turbulence source ready ({self.pacing}, {self.config.loop.frame_rate_hz:g} Hz, "
                                f"seeing {atm.seeing_arcsec}\")")
 
@@ -91,15 +95,20 @@ class TurbulenceSourceNode(LoopNode):
         if self.audience_ready:
             return
         counts = [self.subscriber_count(t) for t in ("turbulence_opd", "turbulence_modes")]
-        if max(counts) >= self.wait_for_subscribers and (not self.wait_for_recorder or self.recorder_ready()):
+        unread = self.unrecorded_topics() if self.wait_for_recorder else []
+        if max(counts) >= self.wait_for_subscribers and not unread:
             self.audience_ready = True
             self.destroy_timer(self.audience_timer)
             self.get_logger().info(f"{max(counts)} subscribers: starting")
             if self.pacing == "lockstep":
                 self.release()
+        elif time.monotonic() - self._audience_said >= AUDIENCE_REPORT_S:
+            self._audience_said = time.monotonic()
+            self.get_logger().warning(self.audience_awaited(max(counts), unread))
 
-    def recorder_ready(self) -> bool:
-        """Whether every array topic of the loop has a DDS reader of a node other than the loop's own.
+    def unrecorded_topics(self) -> list[str]:
+        """The loop's array topics (resolved) that have no reliable DDS reader of a node other than the
+        loop's own yet: what ``wait_for_recorder`` waits for.
 
         (By node name, not by count: a composed process serves its own readers without DDS, so
         how many loop readers DDS sees depends on the composition. Reliable readers only: a
@@ -108,11 +117,34 @@ class TurbulenceSourceNode(LoopNode):
         from rclpy.qos import ReliabilityPolicy
 
         images = ("mirror_opd", "wfs_frame") if self.config.wfs.model == "pyramid" else ("mirror_opd",)
-        topics = (*RECORDED_TOPICS, *(t for t in images if self.image_every))
-        return all(any(info.node_name not in LOOP_NODE_NAMES
-                       and info.qos_profile.reliability == ReliabilityPolicy.RELIABLE
-                       for info in self.get_subscriptions_info_by_topic(self.resolve_topic_name(t)))
-                   for t in topics)
+        topics = [self.resolve_topic_name(t) for t in (*RECORDED_TOPICS, *(t for t in images if self.image_every))]
+        return [t for t in topics
+                if not any(info.node_name not in LOOP_NODE_NAMES
+                           and info.qos_profile.reliability == ReliabilityPolicy.RELIABLE
+                           for info in self.get_subscriptions_info_by_topic(t))]
+
+    def audience_awaited(self, subscribers: int, unread: list[str]) -> str:
+        """What frame 0 is held for, in words: the subscribers missing, and for each topic the recorder
+        does not read yet, who publishes it (a topic that nobody publishes is never recorded: a
+        replacement node that leaves out a recorded topic holds the loop here)."""
+        parts = []
+        if subscribers < self.wait_for_subscribers:
+            parts.append(f"{subscribers} of the {self.wait_for_subscribers} subscribers of turbulence_opd / "
+                         "turbulence_modes (wait_for_subscribers)")
+        published: dict[str, list[str]] = {}
+        for topic in unread:
+            writers = sorted({f"{i.node_namespace.rstrip('/')}/{i.node_name}"
+                              for i in self.get_publishers_info_by_topic(topic)})
+            published.setdefault(", ".join(writers), []).append(topic)
+        for writers, topics in sorted(published.items(), key=lambda kv: kv[0] != ""):
+            if writers:
+                parts.append(f"a reliable reader besides the loop's (the recorder) on {', '.join(topics)}, "
+                             f"published by {writers}")
+            else:
+                parts.append(f"a publisher and the recorder's reader on {', '.join(topics)}: no node publishes "
+                             "them (a node that replaces a loop node must publish every recorded topic, or run "
+                             "the graph without the recorder)")
+        return "frame 0 held: waiting for " + "; and for ".join(parts)
 
     # --- parameters ------------------------------------------------------------------------------
     def validate_changes(self, changes: dict[str, Any], merged: dict[str, Any]) -> None:

@@ -29,6 +29,7 @@ from typing import Any
 import numpy as np
 
 from soul_ao.errors import ParameterError
+from soul_ao.frame_messages import history_depth
 from soul_ao.nodes.base import FrameBuffer, LoopNode, run_node
 from soul_ao.stages import TurbulenceFrame, WfsStage
 
@@ -55,7 +56,7 @@ class WfsCameraNode(LoopNode):
         self.strehl_batch = self.telemetry_publisher("strehl", (2,), ("values",))
         self.pyramid = self.config.wfs.model == "pyramid"
         if self.pyramid:
-            self.array_publisher("wfs_frame")
+            self.array_publisher("wfs_frame", history_depth(self.image_every))
         self.buffer = FrameBuffer(INPUTS)
         self.next_frame: int | None = None
         self.stamps: dict[int, int] = {}
