@@ -72,6 +72,35 @@ def test_up_runs_n_frames_and_leaves_nothing_running(env, tmp_path, compose, pro
     assert len(pids) == processes and not any(alive(p) for p in pids)
 
 
+def test_up_records_to_the_bag_it_names_without_the_excluded_topics_and_says_what_a_frame_costs(env, tmp_path):
+    """-o BAG, --exclude: the path and the size are said before the run, the bag holds what was asked
+    (the loop does not wait for a reader of a topic left out), and the size said is the bag's."""
+    from soul_ao.bag.reader import open_bag
+
+    with running_up(env, tmp_path, "--frames", "300", "-o", "run1", "--exclude", "turbulence_opd$") as up:
+        out, err = up.communicate(timeout=120)
+    assert up.returncode == 0, out + err
+    said = re.search(r"^recording to run1: about (\d+) kB a frame, \d+ MB per second at 1000 Hz; largest: ", out, re.M)
+    assert said, out
+    assert "done: 300 frames" in out and re.search(r"^bag: run1 \([0-9.]+ MB\)$", out, re.M), out
+    topics = set(open_bag(tmp_path / "run1").topics)
+    assert f"{NAMESPACE}/turbulence_opd" not in topics and f"{NAMESPACE}/turbulence_modes" in topics, topics
+    assert f"{NAMESPACE}/strehl" in topics and f"{NAMESPACE}/mirror_opd" in topics, topics
+    size = sum(f.stat().st_size for f in (tmp_path / "run1").glob("*.mcap"))
+    assert abs(int(said.group(1)) * 1e3 - size / 300) <= 0.15 * size / 300 + 500, (said.group(0), size / 300)
+
+
+def test_recording_options_without_recording_and_an_existing_bag_are_refused(env, tmp_path):
+    (tmp_path / "taken").mkdir()
+    for args, message in ((("--exclude", "slopes"), "--exclude: only with --record (or -o BAG)"),
+                          (("--record", "--include", "("), "--include '(': not a regular expression"),
+                          (("-o", "taken"), "bag taken already exists; refusing to overwrite it")):
+        done = subprocess.run(soul_ao("up", *args, *overrides()), env=env, cwd=tmp_path, capture_output=True,
+                              text=True, timeout=60)
+        assert done.returncode == 2 and message in done.stderr, (args, done.stderr)
+        assert "Traceback" not in done.stderr and "calibration" not in done.stderr    # refused before the build
+
+
 def read_until(stream, pattern: str, timeout_s: float) -> list[str]:
     """Lines of ``stream`` up to the first that matches ``pattern`` (AssertionError after ``timeout_s``)."""
     lines: list[str] = []

@@ -38,6 +38,7 @@ import time
 from typing import Any
 
 import numpy as np
+from rcl_interfaces.msg import ParameterDescriptor
 
 from soul_ao.errors import ParameterError
 from soul_ao.nodes.base import LoopNode, run_node
@@ -46,6 +47,8 @@ from soul_ao.stages import TurbulenceFrame, TurbulenceStage
 #: The loop's array topics (images apart), each of which a recorder must read before frame 0.
 RECORDED_TOPICS = ("turbulence_opd", "turbulence_modes", "slopes", "actuator_commands", "actuator_positions",
                    "asm_limits", "residual_modes", "strehl", "modal_measurement", "modal_command", "actuator_forces")
+#: The loop's images (recorded too, when published).
+IMAGE_TOPICS = ("mirror_opd", "wfs_frame")
 #: Names of the loop's own nodes (their readers are not an audience).
 LOOP_NODE_NAMES = ("turbulence_source", "wfs_camera", "controller", "asm")
 #: Seconds frame 0 may be held before the node says what it waits for (then again every as many).
@@ -78,6 +81,9 @@ class TurbulenceSourceNode(LoopNode):
         self.t0: float | None = None
         self.wait_for_subscribers = int(self.declare_parameter("wait_for_subscribers", 1).value)
         self.wait_for_recorder = bool(self.declare_parameter("wait_for_recorder", False).value)
+        #: the topics the recorder records (``soul-ao up --include/--exclude``): what wait_for_recorder waits for
+        self.recorded_topics = [str(t) for t in self.declare_parameter(
+            "recorded_topics", [*RECORDED_TOPICS, *IMAGE_TOPICS], ParameterDescriptor(read_only=True)).value]
         self.audience_ready = self.wait_for_subscribers <= 0 and not self.wait_for_recorder
         self._audience_said = time.monotonic()
         self.get_logger().info(f"turbulence source ready ({self.pacing}, {self.config.loop.frame_rate_hz:g} Hz, "
@@ -117,7 +123,8 @@ class TurbulenceSourceNode(LoopNode):
         from rclpy.qos import ReliabilityPolicy
 
         images = ("mirror_opd", "wfs_frame") if self.config.wfs.model == "pyramid" else ("mirror_opd",)
-        topics = [self.resolve_topic_name(t) for t in (*RECORDED_TOPICS, *(t for t in images if self.image_every))]
+        published = (*RECORDED_TOPICS, *(t for t in images if self.image_every))
+        topics = [self.resolve_topic_name(t) for t in published if t in self.recorded_topics]
         return [t for t in topics
                 if not any(info.node_name not in LOOP_NODE_NAMES
                            and info.qos_profile.reliability == ReliabilityPolicy.RELIABLE
