@@ -172,11 +172,23 @@ def test_param_through_up_names_unknown_and_mistyped_parameters_and_up_prints_ea
         [line] = [x for x in read_until(up.stdout, r"parameters took effect", 30) if "took effect" in x]
         assert re.match(rf"frame\s+\d+\s+{NAMESPACE}/controller: parameters took effect: gain_scale = 0\.5$",
                         line.rstrip())
+        # one value for a per-mode parameter: every mode (it was refused for not being 120 values)
+        every = param(env, "set", "controller", "gain", "0.3")
+        assert every.returncode == 0 and "0.3 for each of its 120 values" in every.stdout, every.stdout + every.stderr
+        got = param(env, "get", "controller", "gain")
+        assert got.returncode == 0 and got.stdout.strip() == f"gain: {[0.3] * 120}", got.stdout
+        # a misspelt node: refused before the timeout, with the nodes there are and the likely one
+        for direct in ((), ("--direct",)):
+            t0 = time.monotonic()
+            typo = param(env, *direct, "--timeout", "30", "set", "controler", "gain_scale", "0.5")
+            assert typo.returncode == 2 and time.monotonic() - t0 < 30, (direct, typo.stderr)
+            assert f"did you mean {NAMESPACE}/controller?" in typo.stderr, (direct, typo.stderr)
+            assert re.search(rf"nodes with parameters seen: .*{NAMESPACE}/asm, .*{NAMESPACE}/wfs_camera", typo.stderr)
         out, err = interrupt(up, 60)
     assert up.returncode == 0, err
     assert re.search(r"^stopped by SIGINT: \d+ frames in [0-9.]+ s since start", out, re.M), out
     assert re.search(r"^  missed \d+, late \d+ frames \(lockstep\)", out, re.M), out
-    assert re.search(r"^  events: parameters x1, started x4$", out, re.M), out
+    assert re.search(r"^  events: parameters x2, started x4$", out, re.M), out
     assert err.count("waiting for the first frame") <= 1
     pids = [int(p) for p in re.findall(r"\(pid (\d+)\)", err)]
     assert len(pids) == 4 and not any(alive(p) for p in pids)

@@ -2,7 +2,7 @@
 
 Works like ``ros2 param``: ``soul-ao param set controller gain_scale 0.5`` (the value is YAML:
 ``[0.4, 0.4]``, ``true``, ``commissioning``; for a floating-point parameter ``nan``, ``inf`` and
-``1e-3`` are numbers). Exit codes: 0 done; 1 the node refused the change (its reason printed);
+``1e-3`` are numbers; one value for a per-mode array, ``gain 0.3``, sets every mode). Exit codes: 0 done; 1 the node refused the change (its reason printed);
 2 a parameter the node does not have (the ones it has are listed), a value of the wrong type (said
 in words), or no such node within ``--timeout``.
 
@@ -86,7 +86,9 @@ def run_request(client: Any, request: dict[str, Any], out: TextIO, err: TextIO) 
     status = 0
     for name, ok, reason in client.set(values):
         if ok:
-            print(f"set {name}: accepted (applied at the next frame; see loop_events)", file=out)
+            every = f"{values[name]!r} for each of its {client.expanded[name]} values, " \
+                if name in client.expanded else ""
+            print(f"set {name}: accepted ({every}applied at the next frame; see loop_events)", file=out)
         else:
             print(f"set {name}: REFUSED by {client.target}: {reason}", file=err)
             status = 1

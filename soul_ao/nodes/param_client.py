@@ -50,6 +50,11 @@ POLL_S = 0.005
 RETRY_S = 0.25
 #: Most participants a direct call starts; past that it waits for the nodes' periodic announcements.
 MAX_PARTICIPANTS = 6
+#: Seconds after which a node that is not seen, while a node of a name close to it is, is taken for a
+#: misspelt name (``controler``): the call stops there and names the nodes, instead of waiting for the
+#: whole timeout. (Discovery of the nodes of one graph by a participant takes 0.05-3 s, so a node
+#: that exists and has a near-namesake may, rarely, be refused so; the message says it waited.)
+MISSPELT_AFTER_S = 2.0
 
 #: rcl_interfaces/msg/ParameterType -> (ROS type name, what it takes, in words)
 TYPE_WORDS = {
@@ -205,6 +210,8 @@ class ParamClient:
         self._participant, self._clients = self._tried[0]
         self.timings["start"] = time.perf_counter() - t0
         self._names: list[str] | None = None
+        #: parameter name -> length, for each array parameter of the last set given one value for all
+        self.expanded: dict[str, int] = {}
 
     def _add_participant(self, shared: Participant | None = None) -> None:
         """Clients of the node's five services on ``shared``, or on a new participant of this process."""
@@ -225,11 +232,42 @@ class ParamClient:
         self._names = None
         self.timings = {}
 
+    def nodes_with_parameters(self) -> list[str]:
+        """The nodes (fully qualified) whose parameter services the participants of this client see."""
+        names: set[str] = set()
+        for participant, _ in self._tried:
+            try:
+                services = participant.node.get_service_names_and_types()
+            except Exception:  # noqa: BLE001 - a participant shut down meanwhile: it sees nothing
+                continue
+            # (the names include services that only have clients, such as those of this client: servers only)
+            names.update(name[: -len("/get_parameters")] for name, _ in services
+                         if name.endswith("/get_parameters") and participant.node.count_services(name) > 0)
+        return sorted(names)
+
+    def _absent(self, service: str, waited_s: float, seen: list[str]) -> ParameterError:
+        """The error for a node not seen: the nodes that are, and the names close to the one asked."""
+        import difflib
+
+        close = difflib.get_close_matches(self.target, seen, n=3, cutoff=0.75)
+        where = f"nodes with parameters seen: {', '.join(seen)}" if seen else \
+            "no node with parameter services seen at all (is the graph running, in this ROS domain?)"
+        guess = f"; did you mean {' or '.join(close)}?" if close else ""
+        return ParameterError(f"node {self.target}: parameter service {self.target}/{service} not available "
+                              f"within {waited_s:.3g} s; {where}{guess}")
+
     def _wait_for_service(self, service: str) -> Any:
         """The client of ``service`` once the node's service is seen (on whichever participant sees it
-        first; a direct call starts another participant every :data:`RETRY_S`, see the module docstring)."""
+        first; a direct call starts another participant every :data:`RETRY_S`, see the module docstring).
+
+        A node that is not seen while one of a close name is (:data:`MISSPELT_AFTER_S`), or not within
+        the timeout, is refused with the nodes that are seen named."""
+        import difflib
+
         t0 = time.perf_counter()
-        deadline = time.monotonic() + self.timeout_s
+        started = time.monotonic()
+        deadline = started + self.timeout_s
+        next_look = started + MISSPELT_AFTER_S
         while True:
             for participant, clients in self._tried:
                 if clients[service].service_is_ready():
@@ -239,8 +277,12 @@ class ParamClient:
                     return clients[service]
             now = time.monotonic()
             if now >= deadline or not self._participant.context.ok():
-                raise ParameterError(f"node {self.target}: parameter service {self.target}/{service} not available "
-                                     f"within {self.timeout_s:g} s (is the node running, in this ROS domain?)")
+                raise self._absent(service, self.timeout_s, self.nodes_with_parameters())
+            if now >= next_look:                 # (the graph's names, every 0.1 s once MISSPELT_AFTER_S passed)
+                next_look = now + 0.1
+                seen = self.nodes_with_parameters()
+                if self.target not in seen and difflib.get_close_matches(self.target, seen, n=1, cutoff=0.75):
+                    raise self._absent(service, now - started, seen)
             if self._owned and len(self._tried) < MAX_PARTICIPANTS and now - self._tried[-1][0].started >= RETRY_S:
                 self._add_participant()
             time.sleep(POLL_S)
@@ -325,6 +367,7 @@ class ParamClient:
             ParameterTypeError: a value that is not of the parameter's type, or a read-only parameter.
         """
         self.check_names(list(values))
+        self.expanded = {}
         current = self.get_typed(list(values))
         descriptors = self.describe(list(values))
         out: dict[str, tuple[Any, int | None]] = {}
@@ -338,6 +381,10 @@ class ParamClient:
                 out[name] = (value, None)
                 continue
             converted = coerce_value(value, type_id)
+            length = len(current[name][1] or ()) if type_id in (6, 7, 8, 9) else 0
+            if converted is None and length and (item := coerce_value(value, type_id - 5)) is not None:
+                converted = [item] * length           # a scalar for a per-mode (per-layer) array: every one
+                self.expanded[name] = length
             if converted is None:
                 raise ParameterTypeError(
                     f"parameter {name!r} of node {self.target} takes {type_words(type_id)}; "
@@ -351,10 +398,12 @@ class ParamClient:
         ``atomic`` (default): one SetParametersAtomically request, validated by the node as a whole
         and applied all or nothing; else SetParameters, where each parameter stands alone.
         ``check`` (default): names and types are checked first (UnknownParameterError,
-        ParameterTypeError) and values converted to the parameter's type (ints to floats for a double).
+        ParameterTypeError) and values converted to the parameter's type (ints to floats for a double);
+        a scalar given for an array parameter (``gain 0.3``) sets every element (:attr:`expanded`).
         """
         from rcl_interfaces.srv import SetParameters, SetParametersAtomically
 
+        self.expanded = {}
         if check:
             typed = self.typed_values(values)
             params = [_parameter_message(name, value, type_id) for name, (value, type_id) in typed.items()]
