@@ -73,6 +73,23 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"soul-ao {args.verb}: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:
+        return _reader_gone()
+
+
+#: Exit status of a program whose reader closed its output (``soul-ao bag info BAG | head``): 128 + SIGPIPE.
+EXIT_PIPE_CLOSED = 141
+
+
+def _reader_gone() -> int:
+    """The reader of stdout left (``| head``): stop quietly, as a shell tool does. stdout now points at
+    /dev/null, so that the interpreter's final flush of what is left has nowhere to fail."""
+    import os
+
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    os.dup2(devnull, sys.stdout.fileno())
+    os.close(devnull)
+    return EXIT_PIPE_CLOSED
 
 
 if __name__ == "__main__":

@@ -47,8 +47,13 @@ def test_a_profile_file_sets_the_gains_of_the_run(tmp_path, capsys) -> None:
     same = _profile(tmp_path / "same.yaml", g0, f0)
     code, same_out, _ = _sim(capsys, "--profile", str(same))
     assert code == 0
-    strip = lambda text: [line for line in text.splitlines() if not line.startswith("speed")]  # noqa: E731
+    strip = lambda text: [line for line in text.splitlines()  # noqa: E731
+                          if not line.startswith(("speed", "controller: profile"))]
     assert strip(same_out) == strip(default_out)
+    # and says which profile it ran, with what gains (it never said it)
+    said = f"gain 0.4, forgetting factor 1 on {n} controlled modes"        # commissioning: f = 1 below mode 50
+    assert f"controller: profile commissioning (controller.profile), {said}" in default_out
+    assert f"controller: profile {same} (--profile), {said}" in same_out
     # A quarter of the gain on a bright star (noise small): the rejection bandwidth is ~4x narrower, so the
     # temporal error of the low orders (most of the turbulence's power, least of the fitting error) grows:
     # for a Kolmogorov temporal PSD its variance scales ~ bandwidth^(-5/3) ... ^(-2/3): >= 1.5x in rms.
@@ -57,6 +62,7 @@ def test_a_profile_file_sets_the_gains_of_the_run(tmp_path, capsys) -> None:
     code, low_out, _ = _sim(capsys, "--profile", str(low), "-o", str(bag))
     assert code == 0
     assert _low_order_rms_nm(low_out) > 1.5 * _low_order_rms_nm(default_out)
+    assert f"controller: profile {low} (--profile), gain 0.1, forgetting factor 1 on {n} controlled modes" in low_out
     # The bag declares what the controller ran with: the file as its profile, and its gains.
     from soul_ao.bag.events import read_parameter_timeline
 

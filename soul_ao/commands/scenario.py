@@ -30,7 +30,8 @@ def main(args: argparse.Namespace) -> int:
     from soul_ao.threads import limit_blas_threads
 
     names = available()
-    listing = "\n".join(f"  {name:<10} {description}" for name, description in names.items())
+    width = max((len(name) for name in names), default=0)
+    listing = "\n".join(f"  {name:<{width}}  {description}" for name, description in names.items())
     if args.name is None:
         print(f"scenarios (config/scenarios/*.yaml):\n{listing}")
         return 0

@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
+from typing import Any
 
 from soul_ao.errors import BagError, ParameterError
 from soul_ao.commands.common import ProgressBar, add_config_arguments, config_from_args
@@ -58,6 +59,7 @@ def main(args: argparse.Namespace) -> int:
     if args.profile is not None:
         loop.load_profile(args.profile)
     progress = ProgressBar() if (args.frames >= 200 and not args.quiet) else None
+    print(profile_line(loop, given=args.profile is not None))
     if not (args.record or args.output):
         print(loop.run(args.frames, progress).format())
         return 0
@@ -69,6 +71,20 @@ def main(args: argparse.Namespace) -> int:
     print(summary.format())
     print(f"bag {recording.path}:\n{format_report(recording.rows)}")
     return 0
+
+
+def profile_line(loop: Any, *, given: bool) -> str:
+    """``controller: profile FILE (--profile), gain 0.1..0.4, forgetting factor 0.9..1 on 500 modes``."""
+    rtc = loop.controller
+    n = rtc.n_controlled
+
+    def span(values: Any) -> str:
+        lo, hi = float(values[:n].min()), float(values[:n].max())
+        return f"{lo:g}" if lo == hi else f"{lo:g}..{hi:g}"
+
+    source = "--profile" if given else "controller.profile"
+    return (f"controller: profile {loop.profile} ({source}), gain {span(rtc.gain)}, forgetting factor "
+            f"{span(rtc.forgetting_factor)} on {n} controlled modes")
 
 
 def check_profile(spec: str, config) -> None:
