@@ -16,6 +16,7 @@ its own ROS_DOMAIN_ID and namespace; every process is killed by its process grou
 
 from __future__ import annotations
 
+import copy
 import json
 import os
 import signal
@@ -378,7 +379,16 @@ def test_document_names_every_topic_and_parameter_and_its_qos_table_is_the_code(
                 f"keep-last {qos.depth}",
                 "transient-local" if qos.durability == DurabilityPolicy.TRANSIENT_LOCAL else "volatile"]
 
-    assert rows["every array topic (loop, telemetry, images)"] == described(LOOP_QOS)
+    from soul_ao.frame_messages import history_depth
+
+    default = load_config()
+    assert rows["loop topics (one frame a message)"] == described(LOOP_QOS)
+    telemetry, images = copy.copy(LOOP_QOS), copy.copy(LOOP_QOS)
+    telemetry.depth = history_depth(default.telemetry.batch_frames)
+    images.depth = history_depth(default.telemetry.image_every_frames)
+    assert rows["telemetry topics (batches of `telemetry.batch_frames`, 50)"] == described(telemetry)
+    assert rows["images (`mirror_opd`, `wfs_frame`: one every `telemetry.image_every_frames`, 10)"] == described(images)
+    assert (default.telemetry.batch_frames, default.telemetry.image_every_frames) == (50, 10)
     assert rows["`loop_events`"] == described(EVENTS_QOS)
     assert rows["`loop_diagnostics`"] == described(DIAGNOSTICS_QOS)
 
