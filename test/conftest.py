@@ -9,6 +9,8 @@ import time
 import pytest
 
 from shm_cleanup import ShmTracker
+from skip_policy import (pytest_collectreport, pytest_runtest_logreport, pytest_sessionfinish,  # noqa: F401
+                         pytest_terminal_summary)   # (hooks: a skip without an expected reason fails the run)
 from soul_ao.config import load_config
 from soul_ao.physics.calibration import CalibrationCache
 from soul_ao.threads import limit_blas_threads
