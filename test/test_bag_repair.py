@@ -73,7 +73,8 @@ def test_sigkill_then_repair(tmp_path: Path, compression: str) -> None:
     recovered = report.messages_per_topic["/soul/actuator_forces"]
     # At most the chunk in memory (plus one message written but not yet printed) is lost.
     assert printed - per_chunk <= recovered <= printed + 1, (printed, recovered, str(report))
-    assert report.files[0].complete is False and report.lost_bytes >= 0
+    # what cannot be read is at most the chunk being written when it died (was `lost_bytes >= 0`: true of any report)
+    assert report.files[0].complete is False and report.lost_bytes <= CHUNK + MSG_BYTES + 1024, str(report)
 
     with Reader(bag) as r:  # rosbags reads the repaired bag
         assert sum(c.msgcount for c in r.connections) == recovered

@@ -112,6 +112,18 @@ except ImportError:                    # pragma: no cover - no ROS wheels
     pass
 
 
+def offered_qos(bag: Path) -> dict[str, list[tuple[str, int, str, str]]]:
+    """topic -> (history, depth, reliability, durability) of each offered QoS, from metadata.yaml."""
+    info = yaml.safe_load((bag / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+    out = {}
+    for t in info["topics_with_message_count"]:
+        profiles = t["topic_metadata"]["offered_qos_profiles"]
+        profiles = yaml.safe_load(profiles) if isinstance(profiles, str) else profiles
+        out[t["topic_metadata"]["name"]] = [(q["history"], q["depth"], q["reliability"], q["durability"])
+                                            for q in profiles]
+    return out
+
+
 @pytest.mark.skipif(graph_bag is None, reason="the ROS 2 wheels are not installed")
 def test_in_process_bag_equals_the_lockstep_graph_bag(graph_bag, tmp_path, cache) -> None:
     from soul_ao.bag.events import read_parameter_timeline, split_timeline
@@ -124,6 +136,11 @@ def test_in_process_bag_equals_the_lockstep_graph_bag(graph_bag, tmp_path, cache
         assert common.size >= min(a.frames.size, b.frames.size) - 1 and common.size > 0.9 * b.frames.size, name
         assert a.labels == b.labels, name
         np.testing.assert_array_equal(a.data[ia], b.data[ib], err_msg=name)
+    # the QoS the in-process bag declares is what the graph's writers offered, as far as DDS discovery
+    # tells a recorder (reliability and durability; not the history: the graph's bag says unknown, 0)
+    offered_graph, offered_mine = offered_qos(graph_path), offered_qos(mine)
+    for name in FRAME_TOPICS:
+        assert [q[2:] for q in offered_mine[f"/soul/{name}"]] == [q[2:] for q in offered_graph[f"/soul/{name}"]], name
     config = load_config(None, OVERRIDES)
     kw = dict(frame_rate_hz=config.loop.frame_rate_hz, delay_frames=config.loop.delay_frames, nperseg=64)
     s_graph, s_mine = summarize_bag(graph_path, **kw), summarize_bag(mine, **kw)
