@@ -10,6 +10,7 @@ import subprocess
 import sys
 import time
 from collections.abc import Iterator
+from pathlib import Path
 
 import pytest
 
@@ -88,6 +89,35 @@ def test_up_records_to_the_bag_it_names_without_the_excluded_topics_and_says_wha
     assert f"{NAMESPACE}/strehl" in topics and f"{NAMESPACE}/mirror_opd" in topics, topics
     size = sum(f.stat().st_size for f in (tmp_path / "run1").glob("*.mcap"))
     assert abs(int(said.group(1)) * 1e3 - size / 300) <= 0.15 * size / 300 + 500, (said.group(0), size / 300)
+
+
+def test_up_without_a_node_runs_the_loop_with_ones_own_node_in_its_place(env, tmp_path, monkeypatch):
+    """--without controller: up says how to start a replacement; examples/modal_integrator.py started
+    so closes the loop, and up finishes its --frames."""
+    from soul_ao.commands.calibrate import export_calibration
+
+    monkeypatch.setenv("SOUL_AO_CACHE", env["SOUL_AO_CACHE"])
+    export = tmp_path / "export"
+    export_calibration(SoulSystem.build(load_config(None, SMALL)), export)
+    repo = Path(__file__).resolve().parents[1]
+    mine_env = {**env, "PYTHONPATH": os.pathsep.join([str(repo / "examples"), str(repo)])}
+    with running_up(env, tmp_path, "--frames", "150", "--without", "controller") as up:
+        said = read_until(up.stdout, r"^left out: controller", 90)[-1]
+        ros_args = re.search(r"python -m YOUR_MODULE (--ros-args .*)$", said.rstrip()).group(1).split()
+        mine = subprocess.Popen([sys.executable, "-m", "modal_integrator", *ros_args, "-p", f"calibration_dir:={export}"],
+                                env=mine_env, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                                start_new_session=True)
+        try:
+            out, err = up.communicate(timeout=120)
+        finally:
+            if mine.poll() is None:
+                os.killpg(mine.pid, signal.SIGINT)
+            mine_log, _ = mine.communicate(timeout=30)
+    assert up.returncode == 0 and "done: 150 frames" in out, out + err + mine_log
+    last_sr = float(re.search(r"^  last residual [0-9.]+ nm, SR\(H\) ([0-9.]+)$", out, re.M).group(1))
+    assert last_sr > 0.5, out                         # the replacement closed the loop
+    pids = [int(p) for p in re.findall(r"\(pid (\d+)\)", err)]
+    assert len(pids) == 3 and not any(alive(p) for p in pids)
 
 
 def test_recording_options_without_recording_and_an_existing_bag_are_refused(env, tmp_path):

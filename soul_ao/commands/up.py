@@ -92,6 +92,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="live view address (default 127.0.0.1; 0.0.0.0 to be seen from other machines)")
     parser.add_argument("--view-rate", type=float, default=None,
                         help="live view messages per topic per second (default 15)")
+    parser.add_argument("--without", choices=("turbulence_source", "wfs_camera", "controller", "asm"),
+                        help="leave this loop node out, for your own node to take its place: up prints the "
+                             "command line (namespace, parameter file) to start it with")
     parser.add_argument("--compose", choices=tuple(COMPOSITIONS), default="none",
                         help="loop nodes per process: none (one process each, default), two (turbulence + WFS, "
                              "controller + ASM: fastest real time on two cores), one (all four)")
@@ -388,6 +391,9 @@ def main(args: argparse.Namespace) -> int:
     if args.frames < 0:
         print("soul-ao up: error: --frames must be >= 0", file=sys.stderr)
         return 2
+    if args.without and args.compose != "none":
+        print("soul-ao up: error: --without needs one process per node (--compose none)", file=sys.stderr)
+        return 2
     if args.view:
         from soul_ao.errors import ParameterError
         from soul_ao.nodes.live_view import LiveViewOptions
@@ -425,6 +431,8 @@ def main(args: argparse.Namespace) -> int:
     graph = LoopGraph(args.config, args.overrides, namespace=args.namespace, pacing=args.pacing,
                       domain_id=args.domain_id, with_recorder=args.record, max_frames=args.frames,
                       composed=COMPOSITIONS[args.compose], node_parameters=node_parameters)
+    if args.without:
+        graph.nodes = [n for n in graph.nodes if n.name != args.without]
     if args.view:
         graph.add_node("live_view", parameters=view_parameters(args))
     monitor = gateway = None
@@ -439,9 +447,13 @@ def main(args: argparse.Namespace) -> int:
         graph.start()
         print(f"started {', '.join(f'{n.name} (pid {n.pid})' for n in graph.nodes)}; "
               f"{args.pacing}, namespace {args.namespace}", file=sys.stderr)
+        if args.without:
+            print(f"left out: {args.without}; the loop waits for your node in its place (docs/interface.md), "
+                  f"started e.g. as: python -m YOUR_MODULE --ros-args -r __ns:={graph.namespace} "
+                  f"--params-file {graph.parameters_file}", flush=True)
         monitor = LoopMonitor(["strehl"], namespace=args.namespace, domain_id=args.domain_id, keep_values=False)
         gateway = _start_gateway(args, [name for n in graph.nodes if n.name != "live_view"
-                                        for name in (n.hosted or (n.name,))])
+                                        for name in (n.hosted or (n.name,))] + ([args.without] if args.without else []))
         view_said = not args.view
         waiting = WaitingLine()
         printed = 0
@@ -463,7 +475,7 @@ def main(args: argparse.Namespace) -> int:
                       "config/foxglove_layout.json)", flush=True)
             dead = [(n, rc) for n, rc in graph.poll()]
             finished = finished_loop_nodes(graph, dead)
-            if args.frames and finished >= set(LOOP_NODES):       # the recorder is stopped below
+            if args.frames and finished >= set(LOOP_NODES) - {args.without}:   # the recorder is stopped below
                 how = "done"
                 break
             failed = [(n, rc) for n, rc in dead if rc not in exit_codes.FINISHED_CODES or not args.frames]

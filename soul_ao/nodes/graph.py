@@ -153,6 +153,12 @@ class LoopGraph:
         self.nodes.append(node)
         return node
 
+    @property
+    def parameters_file(self) -> Path | None:
+        """The parameter file every node is started with (written by :meth:`start`): a node of your
+        own started with it takes the graph's configuration."""
+        return self._params_file
+
     def command(self, node: NodeProcess) -> list[str]:
         """The command line that starts ``node``."""
         assert self._params_file is not None
