@@ -54,11 +54,12 @@ def alive(pid: int) -> bool:
     return True
 
 
-@pytest.mark.parametrize("compose, processes", [("none", 4), ("two", 2)])
-def test_up_runs_n_frames_and_leaves_nothing_running(env, tmp_path, compose, processes):
+@pytest.mark.parametrize("compose, processes, record", [("none", 4, ()), ("two", 3, ("--record",))])
+def test_up_runs_n_frames_and_leaves_nothing_running(env, tmp_path, compose, processes, record):
     """Composed too: up's finish check counts the loop nodes a composed process hosts (it once
-    compared node names with ``turbulence_source+wfs_camera`` and printed the last frame forever)."""
-    with running_up(env, tmp_path, "--frames", "300", "--compose", compose) as up:
+    compared node names with ``turbulence_source+wfs_camera`` and printed the last frame forever,
+    the recorder kept running and the bag had no metadata.yaml)."""
+    with running_up(env, tmp_path, "--frames", "300", "--compose", compose, *record) as up:
         try:
             out, err = up.communicate(timeout=120)
         except subprocess.TimeoutExpired:
@@ -71,6 +72,8 @@ def test_up_runs_n_frames_and_leaves_nothing_running(env, tmp_path, compose, pro
     assert "not in the cache" not in err
     pids = [int(p) for p in re.findall(r"\(pid (\d+)\)", err)]
     assert len(pids) == processes and not any(alive(p) for p in pids)
+    if record:
+        assert len(list((tmp_path / "bags").glob("soul_*/metadata.yaml"))) == 1, out
 
 
 def test_up_records_to_the_bag_it_names_without_the_excluded_topics_and_says_what_a_frame_costs(env, tmp_path):
