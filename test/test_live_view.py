@@ -40,9 +40,13 @@ def live(tmp_path_factory):
     domain = unique_domain_id(43)
     ns = f"/live{os.getpid()}"
     with calibration_cache(tmp_path_factory.mktemp("calibration"), OVERRIDES) as env:
-        loop = graph.LoopGraph(overrides=OVERRIDES, pacing="lockstep", domain_id=domain, namespace=ns, env=env)
+        # (the monitor counts as an observer: frame 0 waits for it, for it to have every frame; the
+        # writers keep only the last 100 frames for a reader that matches late)
+        loop = graph.LoopGraph(overrides=OVERRIDES, pacing="lockstep", domain_id=domain, namespace=ns, env=env,
+                               observers=1)
         loop.add_node("live_view", parameters={"port": 0, "rate_hz": RATE_HZ})
-        with graph.LoopMonitor(["strehl", "residual_modes", "mirror_opd"], namespace=ns, domain_id=domain) as monitor, \
+        with graph.LoopMonitor(["strehl", "residual_modes", "mirror_opd", "turbulence_modes"], namespace=ns,
+                               domain_id=domain) as monitor, \
                 loop:
             port = None
             deadline = time.monotonic() + START_TIMEOUT_S
