@@ -48,6 +48,10 @@ def _turbulence_source(c: SoulConfig) -> dict[str, Any]:
              "wind direction per layer [deg] (live)"),
             ("wait_for_subscribers", "int", "1", "hold frame 0 until turbulence_opd or turbulence_modes has this "
              "many subscribers (the WFS + observers; read at start)"),
+            ("wait_for_recorder", "bool", "false", "also hold frame 0 until every recorded topic has a reliable "
+             "reader besides the loop's (the recorder); what it waits for is logged after 5 s (read at start)"),
+            ("recorded_topics", "string[]", "every array topic", "the topics wait_for_recorder waits for "
+             "(read at start)"),
         ],
         "inputs": [("actuator_positions", f"({a},) actuators", "lockstep: frame k is published once positions of "
                     "frame k were seen")],
