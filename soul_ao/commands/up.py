@@ -25,12 +25,13 @@ import sys
 import time
 from collections import deque
 from contextlib import contextmanager
-from pathlib import Path
 from typing import Any, Iterator, Mapping, Sequence, TextIO
 
 import numpy as np
 
 from soul_ao.commands.common import add_config_arguments, config_from_args
+from soul_ao.commands.up_recording import add_recording_arguments, bag_line, recording_parameters, recording_plan, \
+    recording_size
 from soul_ao.nodes import exit_codes
 
 HELP = "run the loop as ROS 2 nodes (one process each, or composed) and show its state; Ctrl-C stops all"
@@ -73,17 +74,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--namespace", default="/soul", help="ROS namespace (default /soul)")
     parser.add_argument("--domain-id", type=int, default=None, help="ROS_DOMAIN_ID (default: the environment's)")
     parser.add_argument("--record", action="store_true", help="also start the recorder node")
-    parser.add_argument("-o", "--output", metavar="BAG",
-                        help="the bag directory to create (implies --record; default bags/soul_<time>)")
-    parser.add_argument("--include", metavar="RE", default="",
-                        help="with --record: record only the topics matching RE (re.search on the full name)")
-    parser.add_argument("--exclude", metavar="RE", default="",
-                        help="with --record: leave out the topics matching RE, e.g. turbulence_opd (46 %% of a "
-                             "bag at the SOUL scale, ~56 kB a frame in all)")
-    parser.add_argument("--compression", choices=("none", "zstd"), default="none",
-                        help="with --record: MCAP chunk compression; zstd saves ~19 %% of a SOUL-scale bag (the "
-                             "images ~30 %%, the other arrays 8-10 %%) for ~1 s of a core per 95 MB: worth it "
-                             "in lock-step, at a cost in real time")
+    add_recording_arguments(parser)
     parser.add_argument("--period", type=float, default=1.0, help="seconds between status lines (default 1)")
     parser.add_argument("--view", action="store_true",
                         help="also start the live view: the loop in Foxglove at ws://HOST:PORT, parameters settable there")
@@ -416,8 +407,8 @@ def main(args: argparse.Namespace) -> int:
         system = SoulSystem.build(config)
     node_parameters: dict[str, dict[str, Any]] = {}
     if recording is not None:
-        node_parameters = recording_parameters(recording, args)
-        print(f"recording to {recording['output']}: {recording_size(system, args)}", flush=True)
+        node_parameters = recording_parameters(recording, args.namespace)
+        print(f"recording to {recording['output']}: {recording_size(system, recording, args.namespace)}", flush=True)
 
     stop_signal: list[str] = []
 
@@ -555,68 +546,6 @@ def main(args: argparse.Namespace) -> int:
             print(f"soul-ao up: could not stop {', '.join(left)}", file=sys.stderr)
             status = 1
     return status
-
-
-def recording_plan(args: argparse.Namespace) -> dict[str, str] | None:
-    """The recorder's settings from ``--record``, ``-o``, ``--include``, ``--exclude``, ``--compression``
-    (None: no recording); ValueError names a bad option. ``-o`` implies ``--record``."""
-    import re
-
-    from soul_ao.nodes.recorder import default_output
-
-    if args.output:
-        args.record = True
-    if not args.record:
-        given = [f"--{k}" for k in ("include", "exclude") if getattr(args, k)] + \
-            (["--compression"] if args.compression != "none" else [])
-        if given:
-            raise ValueError(f"{', '.join(given)}: only with --record (or -o BAG)")
-        return None
-    for key in ("include", "exclude"):
-        try:
-            re.compile(getattr(args, key))
-        except re.error as err:
-            raise ValueError(f"--{key} {getattr(args, key)!r}: not a regular expression ({err})") from err
-    output = args.output or default_output()
-    if Path(output).exists():
-        raise ValueError(f"bag {output} already exists; refusing to overwrite it")
-    return {"output": output, "include": args.include, "exclude": args.exclude, "compression": args.compression}
-
-
-def recording_parameters(recording: dict[str, str], args: argparse.Namespace) -> dict[str, dict[str, Any]]:
-    """Node parameters of a recording: the recorder's settings, and the loop topics it records, which
-    the turbulence source waits for before frame 0 (all by default; none: it waits for nothing)."""
-    from soul_ao.bag.budget import selected
-    from soul_ao.nodes.turbulence_source import IMAGE_TOPICS, RECORDED_TOPICS
-
-    recorder = {"output": str(Path(recording["output"]).resolve())}
-    recorder.update({k: recording[k] for k in ("include", "exclude") if recording[k]})
-    if recording["compression"] != "none":
-        recorder["compression"] = recording["compression"]
-    parameters: dict[str, dict[str, Any]] = {"recorder": recorder}
-    if recording["include"] or recording["exclude"]:
-        topics = list(selected(dict.fromkeys((*RECORDED_TOPICS, *IMAGE_TOPICS), 0.0), args.namespace,
-                               recording["include"], recording["exclude"]))
-        parameters["turbulence_source"] = {"recorded_topics": topics} if topics else {"wait_for_recorder": False}
-    return parameters
-
-
-def recording_size(system: Any, args: argparse.Namespace) -> str:
-    """What the recording will cost on disk, in words, with what to do about it."""
-    from soul_ao.bag.budget import describe, selected, topic_bytes_per_frame
-
-    topics = selected(topic_bytes_per_frame(system), args.namespace, args.include, args.exclude)
-    hint = "" if (args.include or args.exclude) else " (--exclude RE records less)"
-    return describe(topics, system.config.loop.frame_rate_hz) + hint
-
-
-def bag_line(output: str) -> str:
-    """``bag: bags/soul_... (123.4 MB)``, or that no bag was written."""
-    path = Path(output)
-    if not path.is_dir():
-        return f"bag: none written at {output} (see the recorder's lines above)"
-    size = sum(f.stat().st_size for f in path.iterdir() if f.is_file())
-    return f"bag: {output} ({size / 1e6:.1f} MB)"
 
 
 def settled_last(monitor: Any, topic: str, quiet_s: float = 0.3, timeout_s: float = 3.0) -> tuple[int, Any] | None:
