@@ -10,6 +10,7 @@ import subprocess
 import sys
 import time
 from collections.abc import Iterator
+from pathlib import Path
 
 import pytest
 
@@ -53,16 +54,84 @@ def alive(pid: int) -> bool:
     return True
 
 
-def test_up_runs_n_frames_and_leaves_nothing_running(env, tmp_path):
-    done = subprocess.run(soul_ao("up", "--namespace", NAMESPACE, "--frames", "300", "--period", "0.5", *overrides()),
-                          env=env, cwd=tmp_path,
-                          capture_output=True, text=True, timeout=120)
-    assert done.returncode == 0, done.stdout + done.stderr
-    assert "done: 300 frames" in done.stdout
-    assert "calibration: interaction loaded from the cache" in done.stderr          # built by the fixture
-    assert "not in the cache" not in done.stderr
-    pids = [int(p) for p in re.findall(r"\(pid (\d+)\)", done.stderr)]
-    assert len(pids) == 4 and not any(alive(p) for p in pids)
+@pytest.mark.parametrize("compose, processes, record", [("none", 4, ()), ("two", 3, ("--record",))])
+def test_up_runs_n_frames_and_leaves_nothing_running(env, tmp_path, compose, processes, record):
+    """Composed too: up's finish check counts the loop nodes a composed process hosts (it once
+    compared node names with ``turbulence_source+wfs_camera`` and printed the last frame forever,
+    the recorder kept running and the bag had no metadata.yaml)."""
+    with running_up(env, tmp_path, "--frames", "300", "--compose", compose, *record) as up:
+        try:
+            out, err = up.communicate(timeout=120)
+        except subprocess.TimeoutExpired:
+            up.send_signal(signal.SIGINT)
+            out, err = up.communicate(timeout=60)
+            pytest.fail(f"up --compose {compose} --frames 300 did not exit by itself within 120 s:\n{out[-2000:]}")
+    assert up.returncode == 0, out + err
+    assert "done: 300 frames" in out
+    assert "calibration: interaction loaded from the cache" in err          # built by the fixture
+    assert "not in the cache" not in err
+    pids = [int(p) for p in re.findall(r"\(pid (\d+)\)", err)]
+    assert len(pids) == processes and not any(alive(p) for p in pids)
+    if record:
+        assert len(list((tmp_path / "bags").glob("soul_*/metadata.yaml"))) == 1, out
+
+
+def test_up_records_to_the_bag_it_names_without_the_excluded_topics_and_says_what_a_frame_costs(env, tmp_path):
+    """-o BAG, --exclude: the path and the size are said before the run, the bag holds what was asked
+    (the loop does not wait for a reader of a topic left out), and the size said is the bag's."""
+    from soul_ao.bag.reader import open_bag
+
+    with running_up(env, tmp_path, "--frames", "300", "-o", "run1", "--exclude", "turbulence_opd$") as up:
+        out, err = up.communicate(timeout=120)
+    assert up.returncode == 0, out + err
+    said = re.search(r"^recording to run1: about (\d+) kB a frame, \d+ MB per second at 1000 Hz; largest: ", out, re.M)
+    assert said, out
+    assert "done: 300 frames" in out and re.search(r"^bag: run1 \([0-9.]+ MB\)$", out, re.M), out
+    topics = set(open_bag(tmp_path / "run1").topics)
+    assert f"{NAMESPACE}/turbulence_opd" not in topics and f"{NAMESPACE}/turbulence_modes" in topics, topics
+    assert f"{NAMESPACE}/strehl" in topics and f"{NAMESPACE}/mirror_opd" in topics, topics
+    size = sum(f.stat().st_size for f in (tmp_path / "run1").glob("*.mcap"))
+    assert abs(int(said.group(1)) * 1e3 - size / 300) <= 0.15 * size / 300 + 500, (said.group(0), size / 300)
+
+
+def test_up_without_a_node_runs_the_loop_with_ones_own_node_in_its_place(env, tmp_path, monkeypatch):
+    """--without controller: up says how to start a replacement; examples/modal_integrator.py started
+    so closes the loop, and up finishes its --frames."""
+    from soul_ao.commands.calibrate import export_calibration
+
+    monkeypatch.setenv("SOUL_AO_CACHE", env["SOUL_AO_CACHE"])
+    export = tmp_path / "export"
+    export_calibration(SoulSystem.build(load_config(None, SMALL)), export)
+    repo = Path(__file__).resolve().parents[1]
+    mine_env = {**env, "PYTHONPATH": os.pathsep.join([str(repo / "examples"), str(repo)])}
+    with running_up(env, tmp_path, "--frames", "150", "--without", "controller") as up:
+        said = read_until(up.stdout, r"^left out: controller", 90)[-1]
+        ros_args = re.search(r"python -m YOUR_MODULE (--ros-args .*)$", said.rstrip()).group(1).split()
+        mine = subprocess.Popen([sys.executable, "-m", "modal_integrator", *ros_args, "-p", f"calibration_dir:={export}"],
+                                env=mine_env, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                                start_new_session=True)
+        try:
+            out, err = up.communicate(timeout=120)
+        finally:
+            if mine.poll() is None:
+                os.killpg(mine.pid, signal.SIGINT)
+            mine_log, _ = mine.communicate(timeout=30)
+    assert up.returncode == 0 and "done: 150 frames" in out, out + err + mine_log
+    last_sr = float(re.search(r"^  last residual [0-9.]+ nm, SR\(H\) ([0-9.]+)$", out, re.M).group(1))
+    assert last_sr > 0.5, out                         # the replacement closed the loop
+    pids = [int(p) for p in re.findall(r"\(pid (\d+)\)", err)]
+    assert len(pids) == 3 and not any(alive(p) for p in pids)
+
+
+def test_recording_options_without_recording_and_an_existing_bag_are_refused(env, tmp_path):
+    (tmp_path / "taken").mkdir()
+    for args, message in ((("--exclude", "slopes"), "--exclude: only with --record (or -o BAG)"),
+                          (("--record", "--include", "("), "--include '(': not a regular expression"),
+                          (("-o", "taken"), "bag taken already exists; refusing to overwrite it")):
+        done = subprocess.run(soul_ao("up", *args, *overrides()), env=env, cwd=tmp_path, capture_output=True,
+                              text=True, timeout=60)
+        assert done.returncode == 2 and message in done.stderr, (args, done.stderr)
+        assert "Traceback" not in done.stderr and "calibration" not in done.stderr    # refused before the build
 
 
 def read_until(stream, pattern: str, timeout_s: float) -> list[str]:
@@ -136,11 +205,23 @@ def test_param_through_up_names_unknown_and_mistyped_parameters_and_up_prints_ea
         [line] = [x for x in read_until(up.stdout, r"parameters took effect", 30) if "took effect" in x]
         assert re.match(rf"frame\s+\d+\s+{NAMESPACE}/controller: parameters took effect: gain_scale = 0\.5$",
                         line.rstrip())
+        # one value for a per-mode parameter: every mode (it was refused for not being 120 values)
+        every = param(env, "set", "controller", "gain", "0.3")
+        assert every.returncode == 0 and "0.3 for each of its 120 values" in every.stdout, every.stdout + every.stderr
+        got = param(env, "get", "controller", "gain")
+        assert got.returncode == 0 and got.stdout.strip() == f"gain: {[0.3] * 120}", got.stdout
+        # a misspelt node: refused before the timeout, with the nodes there are and the likely one
+        for direct in ((), ("--direct",)):
+            t0 = time.monotonic()
+            typo = param(env, *direct, "--timeout", "30", "set", "controler", "gain_scale", "0.5")
+            assert typo.returncode == 2 and time.monotonic() - t0 < 30, (direct, typo.stderr)
+            assert f"did you mean {NAMESPACE}/controller?" in typo.stderr, (direct, typo.stderr)
+            assert re.search(rf"nodes with parameters seen: .*{NAMESPACE}/asm, .*{NAMESPACE}/wfs_camera", typo.stderr)
         out, err = interrupt(up, 60)
     assert up.returncode == 0, err
     assert re.search(r"^stopped by SIGINT: \d+ frames in [0-9.]+ s since start", out, re.M), out
     assert re.search(r"^  missed \d+, late \d+, behind \d+ frames \(paced\)", out, re.M), out
-    assert re.search(r"^  events: parameters x1, started x4$", out, re.M), out
+    assert re.search(r"^  events: parameters x2, started x4$", out, re.M), out
     assert err.count("waiting for the first frame") <= 1
     pids = [int(p) for p in re.findall(r"\(pid (\d+)\)", err)]
     assert len(pids) == 4 and not any(alive(p) for p in pids)
@@ -162,6 +243,10 @@ def test_sigint_while_recording_prints_the_summary_and_the_recorders_report(env,
     # nothing lost at Ctrl-C: the WFS's last partial telemetry batch reached the bag, frame for frame
     frames = {m.group(1): int(m.group(2)) for m in re.finditer(rf"^{NAMESPACE}/(\w+)\s+\d+\s+(\d+)\s", report, re.M)}
     assert frames["strehl"] == frames["residual_modes"] == frames["slopes"], frames
+    # the summary counts the frames the loop ran until it stopped, as many as the bag holds (it once
+    # took the monitor's last status frame before stopping the nodes: "2100 frames" for 2636 recorded)
+    summary = int(re.search(r"^stopped by SIGINT: (\d+) frames", out, re.M).group(1))
+    assert summary == frames["strehl"], (summary, frames)
 
 
 def test_gateway_answers_and_a_second_one_in_the_same_domain_keeps_its_socket(tmp_path):

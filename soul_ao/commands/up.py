@@ -30,6 +30,8 @@ from typing import Any, Iterator, Mapping, Sequence, TextIO
 import numpy as np
 
 from soul_ao.commands.common import add_config_arguments, config_from_args
+from soul_ao.commands.up_recording import add_recording_arguments, bag_line, recording_parameters, recording_plan, \
+    recording_size
 from soul_ao.nodes import exit_codes, scheduling
 from soul_ao.nodes.pacing import DEFAULT_PACING, PACING_MODES
 
@@ -94,6 +96,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--namespace", default="/soul", help="ROS namespace (default /soul)")
     parser.add_argument("--domain-id", type=int, default=None, help="ROS_DOMAIN_ID (default: the environment's)")
     parser.add_argument("--record", action="store_true", help="also start the recorder node")
+    add_recording_arguments(parser)
     parser.add_argument("--period", type=float, default=1.0, help="seconds between status lines (default 1)")
     parser.add_argument("--view", action="store_true",
                         help="also start the live view: the loop in Foxglove at ws://HOST:PORT, parameters settable there")
@@ -102,6 +105,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="live view address (default 127.0.0.1; 0.0.0.0 to be seen from other machines)")
     parser.add_argument("--view-rate", type=float, default=None,
                         help="live view messages per topic per second (default 15)")
+    parser.add_argument("--without", choices=("turbulence_source", "wfs_camera", "controller", "asm"),
+                        help="leave this loop node out, for your own node to take its place: up prints the "
+                             "command line (namespace, parameter file) to start it with")
     parser.add_argument("--compose", choices=tuple(COMPOSITIONS), default="none",
                         help="loop nodes per process: none (one process each, default), two (turbulence + WFS, "
                              "controller + ASM: fastest real time on two cores), one (all four); with --record the "
@@ -440,6 +446,9 @@ def main(args: argparse.Namespace) -> int:
     except scheduling.SchedulingError as err:
         print(f"soul-ao up: error: {err}", file=sys.stderr)
         return 2
+    if args.without and args.compose != "none":
+        print("soul-ao up: error: --without needs one process per node (--compose none)", file=sys.stderr)
+        return 2
     if args.view:
         from soul_ao.errors import ParameterError
         from soul_ao.nodes.live_view import LiveViewOptions
@@ -451,12 +460,21 @@ def main(args: argparse.Namespace) -> int:
         except ParameterError as err:
             print(f"soul-ao up: error: --view: {err}", file=sys.stderr)
             return 2
+    try:
+        recording = recording_plan(args)
+    except ValueError as err:
+        print(f"soul-ao up: error: {err}", file=sys.stderr)
+        return 2
     config = config_from_args(args)
     print(header(config, args), flush=True)
     if (refusal := scheduling.realtime_refusal(args.rt_priority)) is not None:
         print(f"soul-ao up: {refusal}", file=sys.stderr, flush=True)
     with calibration_report():
-        SoulSystem.build(config)
+        system = SoulSystem.build(config)
+    node_parameters: dict[str, dict[str, Any]] = {}
+    if recording is not None:
+        node_parameters = recording_parameters(recording, args.namespace)
+        print(f"recording to {recording['output']}: {recording_size(system, recording, args.namespace)}", flush=True)
 
     stop_signal: list[str] = []
 
@@ -471,7 +489,9 @@ def main(args: argparse.Namespace) -> int:
                       rt_priority=args.rt_priority, cpus=affinity,
                       recorder_composed=args.compose != "none",
                       domain_id=args.domain_id, with_recorder=args.record, max_frames=args.frames,
-                      composed=COMPOSITIONS[args.compose])
+                      composed=COMPOSITIONS[args.compose], node_parameters=node_parameters)
+    if args.without:
+        graph.nodes = [n for n in graph.nodes if n.name != args.without]
     if args.view:
         graph.add_node("live_view", parameters=view_parameters(args))
     monitor = gateway = None
@@ -486,9 +506,13 @@ def main(args: argparse.Namespace) -> int:
         graph.start()
         print(f"started {', '.join(f'{n.name} (pid {n.pid})' for n in graph.nodes)}; "
               f"{args.pacing}, namespace {args.namespace}", file=sys.stderr)
+        if args.without:
+            print(f"left out: {args.without}; the loop waits for your node in its place (docs/interface.md), "
+                  f"started e.g. as: python -m YOUR_MODULE --ros-args -r __ns:={graph.namespace} "
+                  f"--params-file {graph.parameters_file}", flush=True)
         monitor = LoopMonitor(["strehl"], namespace=args.namespace, domain_id=args.domain_id, keep_values=False)
         gateway = _start_gateway(args, [name for n in graph.nodes if n.name != "live_view"
-                                        for name in (n.hosted or (n.name,))])
+                                        for name in (n.hosted or (n.name,))] + ([args.without] if args.without else []))
         view_said = not args.view
         waiting = WaitingLine()
         printed = 0
@@ -509,8 +533,8 @@ def main(args: argparse.Namespace) -> int:
                 print(f"live view: {line} (Foxglove: Open connection > Foxglove WebSocket; layout "
                       "config/foxglove_layout.json)", flush=True)
             dead = [(n, rc) for n, rc in graph.poll()]
-            finished = {n for n, rc in dead if rc in exit_codes.FINISHED_CODES}
-            if args.frames and finished >= set(LOOP_NODES):       # the recorder is stopped below
+            finished = finished_loop_nodes(graph, dead)
+            if args.frames and finished >= set(LOOP_NODES) - {args.without}:   # the recorder is stopped below
                 how = "done"
                 break
             failed = [(n, rc) for n, rc in dead if rc not in exit_codes.FINISHED_CODES or not args.frames]
@@ -549,11 +573,14 @@ def main(args: argparse.Namespace) -> int:
         print(f"soul-ao up: {stop}: stopping the nodes", file=sys.stderr)
     finally:
         elapsed = time.monotonic() - started
+        # The nodes first, the monitor still listening: a node stopped by a signal publishes the frames
+        # of its last telemetry batch as it stops, and the loop ran on while up was being stopped.
+        codes = graph.stop()
         diag_final: dict[str, dict[str, Any]] = {}
         events: list[dict[str, Any]] = []
         if monitor is not None:
-            if "strehl" in monitor.last:
-                frame, values = monitor.last["strehl"]
+            if (last := settled_last(monitor, "strehl")) is not None:
+                frame, values = last
                 last_values, last_frame_seen = (float(values[0]), float(values[1])), frame
             with monitor._lock:
                 diag_final = {n: dict(d) for n, d in monitor.diagnostics.items()}
@@ -562,7 +589,6 @@ def main(args: argparse.Namespace) -> int:
             gateway.close()
         if monitor is not None:
             monitor.close()
-        codes = graph.stop()
         frames = args.frames if how == "done" else (None if last_frame_seen is None else last_frame_seen + 1)
         print("\n".join(summary_lines(how=how, frames=frames, seconds=elapsed, rate_asked_hz=rate,
                                       pacing=args.pacing, last=last_values, band=config.science.band,
@@ -575,6 +601,8 @@ def main(args: argparse.Namespace) -> int:
             else:
                 print("recorder: no report in its log (last lines below)\n"
                       + "\n".join(report[-5:]), flush=True)
+            if recording is not None:
+                print(bag_line(recording["output"]), flush=True)
         graph.close()
         for s, handler in old.items():
             signal.signal(s, handler)
@@ -586,6 +614,25 @@ def main(args: argparse.Namespace) -> int:
             print(f"soul-ao up: could not stop {', '.join(left)}", file=sys.stderr)
             status = 1
     return status
+
+
+def settled_last(monitor: Any, topic: str, quiet_s: float = 0.3, timeout_s: float = 3.0) -> tuple[int, Any] | None:
+    """The last frame of ``topic`` once the monitor has taken what is in its queue (nothing new for
+    ``quiet_s``, at most ``timeout_s``): after the nodes stopped, their last telemetry batch."""
+    deadline = time.monotonic() + timeout_s
+    last, since = monitor.last.get(topic), time.monotonic()
+    while time.monotonic() < deadline and time.monotonic() - since < quiet_s:
+        time.sleep(0.05)
+        if (now := monitor.last.get(topic)) is not last:
+            last, since = now, time.monotonic()
+    return last
+
+
+def finished_loop_nodes(graph: Any, dead: Sequence[tuple[str, int]]) -> set[str]:
+    """The loop nodes whose process has exited having finished its run: a composed process
+    (``turbulence_source+wfs_camera``) stands for each node it hosts."""
+    return {name for process, rc in dead if rc in exit_codes.FINISHED_CODES
+            for name in (graph.node(process).hosted or (process,))}
 
 
 def view_parameters(args: argparse.Namespace) -> dict[str, Any]:

@@ -203,6 +203,12 @@ class LoopGraph:
         self.nodes.append(node)
         return node
 
+    @property
+    def parameters_file(self) -> Path | None:
+        """The parameter file every node is started with (written by :meth:`start`): a node of your
+        own started with it takes the graph's configuration."""
+        return self._params_file
+
     def command(self, node: NodeProcess) -> list[str]:
         """The command line that starts ``node``."""
         assert self._params_file is not None
@@ -404,7 +410,8 @@ class LoopMonitor:
         self.context = Context()
         rclpy.init(context=self.context, domain_id=domain_id, args=[],
                    signal_handler_options=SignalHandlerOptions.NO)
-        self.node = rclpy.create_node("soul_ao_monitor", context=self.context, start_parameter_services=False)
+        self.node = rclpy.create_node("soul_ao_monitor", context=self.context, namespace=self.namespace or "/",
+                                      start_parameter_services=False)
         import json
 
         def array_callback(topic: str) -> Any:

@@ -24,9 +24,9 @@ also a ROS parameter of the same name (``output``, ``include``, ``exclude``, ``m
   best-effort, transient-local when every publisher is (so a late recorder still gets the loop
   topics' last frames). The publishers' offered QoS are stored in the channel metadata.
 - Lag: how far the recorder may fall behind without losing a message is two depths: the writers'
-  history (100 messages of a loop topic, 0.4 s at 250 Hz; 2000 frames of telemetry) bridges a late
-  receipt (its DDS threads waited for a core), its own queue (``qos_depth``) a late take. Both lags'
-  maxima are in the report rows (``delivery_lag_ms``, ``take_lag_ms``), and a line is printed at stop
+  history (100 frames of every array topic, 0.4 s at 250 Hz: 100 messages of a loop topic, 2
+  batches of telemetry) bridges a late receipt (its DDS threads waited for a core), its own queue
+  (``qos_depth``) a late take. Both lags' maxima are in the report rows (``delivery_lag_ms``, ``take_lag_ms``), and a line is printed at stop
   for a topic where either held more than half of its depth. Under ``soul-ao up --rt-priority P`` the
   recorder runs SCHED_FIFO at ``P - 5`` (parameters ``rt_priority``, ``cpus``): below the loop
   nodes, which it never delays, above everything else on the machine.

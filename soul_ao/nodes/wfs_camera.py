@@ -31,6 +31,7 @@ from typing import Any
 import numpy as np
 
 from soul_ao.errors import ParameterError
+from soul_ao.frame_messages import history_depth
 from soul_ao.nodes.base import FrameBuffer, LoopNode, run_node
 from soul_ao.stages import TurbulenceFrame, WfsStage
 
@@ -55,7 +56,7 @@ class WfsCameraNode(LoopNode):
         self.strehl_batch = self.telemetry_publisher("strehl", (2,), ("values",))
         self.pyramid = self.config.wfs.model == "pyramid"
         if self.pyramid:
-            self.array_publisher("wfs_frame")
+            self.array_publisher("wfs_frame", history_depth(self.image_every))
         self.turbulence_inputs = ("modes", "variance", *(("opd",) if self.stage.needs_map else ()))
         self.buffer = FrameBuffer((*self.turbulence_inputs, "positions"))
         self.next_frame: int | None = None
