@@ -27,8 +27,8 @@ def test_paper_phase_margins() -> None:
     """Paper Sec. 3: g = 0.5 gives 34 deg (integrator) and 44 deg (f = 0.9), 10 deg more."""
     pm_integrator = margins(0.5, 1.0, PAPER_LOOP).phase_margin_deg
     pm_leaky = margins(0.5, 0.9, PAPER_LOOP).phase_margin_deg
-    assert pm_integrator == pytest.approx(33.9, abs=0.5)
-    assert pm_leaky == pytest.approx(43.7, abs=0.5)
+    assert pm_integrator == pytest.approx(34.0, abs=0.5)          # the paper's numbers, not the code's 33.9
+    assert pm_leaky == pytest.approx(44.0, abs=0.5)               # and 43.7
     assert pm_leaky - pm_integrator == pytest.approx(10.0, abs=0.5)
 
 
