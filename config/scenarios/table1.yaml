@@ -9,10 +9,7 @@ config:
     daytime: {enabled: true}         # calibration source (no atmosphere in the light path), the ASM plays the turbulence
     optical_gain: {enabled: true}    # a real pyramid loses sensitivity with the residual (calibrated on the diffractive model)
     misregistration: {shift_x_subap: 0.25}   # assumed residual WFS-to-ASM mis-registration of a quarter sub-aperture
-    ncpa: {rms_nm: 140.0}            # a static error the loop copies into the science path (wrong reference slopes). Not
-                                     #   argued from a source: without it every column's SR implies 185-237 nm beyond ours,
-                                     #   whatever R, seeing, modes or rate; one number for all columns, chosen from a scan
-                                     #   of 0 / 100 / 140 / 200 nm against the whole table (README)
+                                     # no static error: the fitted 140 nm is the labelled variant table1_fitted_ncpa.yaml
 frames: 3000                         # per column (6 s at 500 Hz, 12 s at 250 Hz)
 discard: 1000                        # the bootstrap, left out of SR and forces
 goal_sr_points: 10                   # issue 9: SR within 10 points of the paper's
