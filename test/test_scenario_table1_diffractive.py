@@ -41,7 +41,8 @@ def test_short_run_reports_both_models_for_the_r_14_3_pair(tmp_path):
         assert during > 0 and after > 0
     # the same seed: P.I. and L.I. meet the same disturbance before their commands differ, so the
     # bootstrap's peak (the first frames', the ASM playing the open-loop turbulence) is the same
-    assert rows[0][8] == rows[2][8] and rows[1][8] == rows[3][8]
+    during = [r[8].split("/")[0] for r in rows]
+    assert during[0] == during[2] and during[1] == during[3]
     assert report.count("command rms P.I. / L.I. largest at modes") == 2
     assert (tmp_path / "pair_01_02.png").read_bytes()[:8] == PNG
 

@@ -12,7 +12,8 @@ Reported per run: closed or not and the frame the bootstrap ended at (the first 
 residual's 10-frame running mean is within ``closed_factor`` of the median residual of the run's
 second half, in a run the ASM's limits and the RTC's safety never opened; a run whose late residual
 is not below half its first frame's is not closed), peak stroke and peak force during the bootstrap
-(frames < ``discard``) and after it, SR(H) after it, and per mode the rms of the modal command
+(frames < ``discard``) and after it, the peak of the RTC's own command ``c(k)`` (in the daytime test
+the shell holds ``c(k)`` plus the disturbance: ``c`` is what the controller asks for), SR(H) after it, and per mode the rms of the modal command
 ``m(k)`` after the bootstrap; per P.I./L.I. pair, the modes where the two differ most. Figures:
 ``pair_<columns>.png`` (residual against frame, command rms per mode, both models).
 
@@ -52,6 +53,7 @@ class BootstrapRun:
     residual_nm: np.ndarray              # per frame: true residual rms (modal + fitting), nm
     peak_stroke_nm: tuple[float, float]  # max |surface position| held, during / after the bootstrap
     peak_force_n: tuple[float, float]    # max |force|, during / after the bootstrap
+    peak_command_nm: tuple[float, float] # max |c(k)|, the RTC's own command (surface nm), during / after
     command_rms_nm: np.ndarray           # per mode, rms of the modal command m(k) after the bootstrap
     closed_at_frame: int | None          # the bootstrap's end (None: not closed)
 
@@ -88,7 +90,7 @@ def run_one(model: str, spec: dict, column: dict, frames: int, discard: int, clo
     config = column_config(merged(spec, {"config": spec["models"][model]}), column)
     loop = LockstepLoop(SoulSystem.build(config), discard_frames=discard)
     residual = np.zeros(frames)
-    stroke, force = [0.0, 0.0], [0.0, 0.0]
+    stroke, force, asked = [0.0, 0.0], [0.0, 0.0], [0.0, 0.0]
     command_sq: np.ndarray | None = None
 
     def watch(result) -> None:
@@ -97,6 +99,7 @@ def run_one(model: str, spec: dict, column: dict, frames: int, discard: int, clo
         residual[k] = result.wfs.residual_rms_nm
         stroke[after] = max(stroke[after], float(np.abs(result.mirror.positions_nm).max()))
         force[after] = max(force[after], float(np.abs(result.mirror.forces_n).max()))
+        asked[after] = max(asked[after], float(np.abs(result.controller.commands_nm).max()))
         if after:
             m = result.controller.modal_command_nm.astype(np.float64)
             command_sq = m * m if command_sq is None else command_sq + m * m
@@ -104,7 +107,7 @@ def run_one(model: str, spec: dict, column: dict, frames: int, discard: int, clo
     summary = loop.run(frames, on_frame=watch)
     command_rms = np.sqrt(command_sq / (frames - discard))
     run = BootstrapRun(model, column, summary, residual, (stroke[0], stroke[1]), (force[0], force[1]),
-                       command_rms, None)
+                       (asked[0], asked[1]), command_rms, None)
     if run.opened is None:
         run.closed_at_frame = bootstrap_end_frame(residual, closed_factor)
     return run
@@ -156,10 +159,12 @@ def run(spec: dict, output_dir: Path) -> str:
                      f"{c['frame_rate_hz']:g}", r.state,
                      f"{r.peak_stroke_nm[0]:.0f} / {r.peak_stroke_nm[1]:.0f}",
                      f"{1e3 * r.peak_force_n[0]:.0f} / {1e3 * r.peak_force_n[1]:.0f}",
+                     f"{r.peak_command_nm[0]:.0f} / {r.peak_command_nm[1]:.0f}",
                      "-" if r.opened else fmt(100 * s.long_exposure_strehl, ".1f"), f"{s.residual_rms_nm:.0f}",
                      "-" if c.get("paper_sr") is None else f"{100 * c['paper_sr']:.1f}"])
     lines.append(markdown_table(["#", "case", "WFS", "R", "seeing", "modes", "Hz", "loop",
-                                 "peak stroke during / after nm", "peak force during / after mN", "SR(H) %",
+                                 "peak stroke during / after nm", "peak force during / after mN",
+                                 "RTC command peak during / after nm", "SR(H) %",
                                  "residual nm", "paper SR %"], rows))
     lines += ["", "## P.I. against L.I., per pair and model", ""]
     for a, b in zip(only[::2], only[1::2]):
@@ -173,7 +178,8 @@ def run(spec: dict, output_dir: Path) -> str:
             lines.append(
                 f"- {_name(pi.column)} / {_name(li.column)}, {model}: peak force during the bootstrap P.I. / L.I. "
                 f"{pi.peak_force_n[0] / li.peak_force_n[0]:.3f}, after {pi.peak_force_n[1] / li.peak_force_n[1]:.3f}; "
-                f"peak stroke during {pi.peak_stroke_nm[0] / li.peak_stroke_nm[0]:.3f}; "
+                f"peak stroke during {pi.peak_stroke_nm[0] / li.peak_stroke_nm[0]:.3f}; RTC command peak during "
+                f"{pi.peak_command_nm[0] / li.peak_command_nm[0]:.3f}, after {pi.peak_command_nm[1] / li.peak_command_nm[1]:.3f}; "
                 f"command rms P.I. / L.I. largest at modes "
                 + ", ".join(f"{i + 1} ({ratio[i]:.2f}: {pi.command_rms_nm[i]:.1f} / {li.command_rms_nm[i]:.1f} nm)"
                             for i in top))
