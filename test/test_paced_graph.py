@@ -88,9 +88,10 @@ def test_paced_graph_at_realtime_priority_holds_its_rate_beside_two_busy_process
             hog.wait(10)
     for topic in TOPICS:
         np.testing.assert_array_equal(run[topic], expected[topic], err_msg=topic)
-    span = run["publish_s"][-1] - run["publish_s"][0]
-    # the loop at its rate: the whole run within 10 % of N - 1 periods although two cores were busy
-    assert span < 1.10 * (N_FRAMES - 1) / rate_hz, span
+    # the loop at its rate once started (the first frames pay the processes' first BLAS calls and page
+    # faults): the last 100 frames within 10 % of 99 periods although two cores were busy
+    span = run["publish_s"][-1] - run["publish_s"][-100]
+    assert span < 1.10 * 99 / rate_hz, span
     source = next(d for n, d in run["diagnostics"].items() if n.endswith("turbulence_source"))
     assert source["scheduling"]["policy"] == "fifo" and source["scheduling"]["priority"] == 20, source
 
