@@ -51,6 +51,7 @@ from soul_ao.errors import NonFiniteError, ShapeError, SoulAOError
 from soul_ao.frame_messages import decode_frames, encode_cdr
 from soul_ao.nodes import exit_codes
 from soul_ao.nodes.intra_process import IntraProcessBus, LocalSubscription
+from soul_ao.nodes.parent_watch import PARENT_DEATH_SIGNAL, end_with_parent
 
 import rclpy
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
@@ -478,7 +479,8 @@ class FrameBuffer:
 def run_node(node_class: type[LoopNode], args: Sequence[str] | None = None) -> int:
     """``main()`` of a loop node: init, build, spin (EventsExecutor) until max_frames or a signal.
 
-    SIGINT/SIGTERM end the spinning at the next frame boundary; the node then publishes its partly
+    SIGINT/SIGTERM, or the death of the launcher (:mod:`soul_ao.nodes.parent_watch`), end the
+    spinning at the next frame boundary; the node then publishes its partly
     filled telemetry batches and waits for its readers (a recorder) to acknowledge them, so a run
     stopped by Ctrl-C loses no telemetry. A second signal leaves at once. Leaving is bounded
     (:data:`EXIT_WATCHDOG_S`, to the process's end); SIGUSR1 writes every thread's traceback to the
@@ -521,6 +523,7 @@ def run_nodes(node_classes: Sequence[type[LoopNode]], args: Sequence[str] | None
 
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
+    end_with_parent(lambda: _launcher_gone(node_classes, stop_signal))     # (stops as on SIGTERM)
     faulthandler.register(signal.SIGUSR1, all_threads=True)    # kill -USR1: where is it now (into its log)
     nodes: list[LoopNode] = []
     executor = None
@@ -567,6 +570,14 @@ def run_nodes(node_classes: Sequence[type[LoopNode]], args: Sequence[str] | None
     # The watchdog stays armed: the interpreter's own exit, 0.7-1.9 s after this return (measured,
     # 4 loop nodes at load 9), is bounded too. run_nodes is the main() of its process.
     return code
+
+
+def _launcher_gone(node_classes: Sequence[type[LoopNode]], stop_signal: list[int]) -> None:
+    """The process that started these nodes died (:mod:`soul_ao.nodes.parent_watch`): stop as on SIGTERM."""
+    if not stop_signal:
+        names = ", ".join(c.NODE_NAME for c in node_classes)
+        print(f"{names}: the launcher (parent process) is gone: stopping", file=sys.stderr, flush=True)
+        stop_signal.append(int(PARENT_DEATH_SIGNAL))
 
 
 def _arm_exit_watchdog() -> bool:

@@ -7,7 +7,8 @@ one parameter file for the common parameters (``config_file``, ``overrides``, ``
 if given, with ``OPENBLAS_NUM_THREADS=1`` (4 processes on 2 cores; each node also limits BLAS to one
 thread itself, so the same seed gives the same bits however it is started).
 Each process gets its own process group and is stopped by it (SIGINT, then SIGTERM, then SIGKILL):
-nothing is left running. Output goes to one log file per node.
+nothing is left running, even when the launcher itself is killed: each node ends with it
+(:mod:`soul_ao.nodes.parent_watch`). Output goes to one log file per node.
 
 Faults: in ``lockstep`` a dead node stalls the loop (every stage waits for its inputs) and
 :meth:`LoopGraph.poll` names it; :meth:`LoopGraph.restart` starts it again and it rejoins without
@@ -36,6 +37,7 @@ import yaml
 
 from soul_ao.errors import SoulAOError
 from soul_ao.nodes import exit_codes
+from soul_ao.nodes.parent_watch import launcher_environment
 from soul_ao.nodes.ros_env import ros_environment
 
 #: Reader queue of :class:`LoopMonitor` (frames it can fall behind without losing any).
@@ -178,7 +180,7 @@ class LoopGraph:
         node.log_path = self.log_dir / f"{node.name}.log"
         log = open(node.log_path, "ab")
         try:
-            node.process = subprocess.Popen(self.command(node), env=self.env, stdout=log, stderr=subprocess.STDOUT,
+            node.process = subprocess.Popen(self.command(node), env={**self.env, **launcher_environment()}, stdout=log, stderr=subprocess.STDOUT,
                                             stdin=subprocess.DEVNULL, start_new_session=True)
         finally:
             log.close()

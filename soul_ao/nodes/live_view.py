@@ -50,6 +50,7 @@ from soul_ao.live_messages import (FLOAT32_MULTI_ARRAY, FORCES_TOPIC, HISTOGRAM_
                                    IMAGE_SUFFIX, JSON_OBJECT_SCHEMA, cdr_string, channel_schema, histogram_message,
                                    last_frame_cdr, raw_image)
 from soul_ao.nodes import exit_codes
+from soul_ao.nodes.parent_watch import end_with_parent
 
 #: Topics shown by default: the telemetry (batched) and the decimated images, which only observers read.
 DEFAULT_TOPICS = ("strehl", "residual_modes", "modal_command", "modal_measurement", "actuator_forces",
@@ -484,6 +485,7 @@ def main(args: Sequence[str] | None = None) -> int:
         view = LiveView(options_from_node(node), node)
         signal.signal(signal.SIGINT, view.stop)
         signal.signal(signal.SIGTERM, view.stop)
+        end_with_parent(view.stop)              # its launcher gone: stop as on SIGTERM
         host = view.options.host
         print(f"live_view: serving ws://{host}:{view.port} ({view.options.rate_hz:g} messages/s per topic, "
               f"namespace {view.namespace or '/'}); in Foxglove: Open connection > Foxglove WebSocket", flush=True)

@@ -32,6 +32,8 @@ also a ROS parameter of the same name (``output``, ``include``, ``exclude``, ``m
   ``metadata.yaml`` ``custom_data`` (key ``soul_ao.recorder.report``, YAML).
 - The node's parameter services are served by the same take loop (``soul-ao param get recorder
   output`` answers); the recorder's parameters are read-only (they are read once, at start).
+- When the process that started it dies (:mod:`soul_ao.nodes.parent_watch`), the recorder
+  records ``LAUNCHER_GONE_LINGER_S`` more (the loop nodes' last telemetry), then stops as on SIGTERM.
 - A path that cannot be created or written, or a write that fails (disk full), stops the recorder at
   once with exit code 2 and a message naming the file; what was written before stays readable
   (``soul-ao bag repair``).
@@ -44,6 +46,7 @@ import importlib
 import re
 import signal
 import sys
+import threading
 import time
 from dataclasses import dataclass, field
 from datetime import datetime
@@ -57,6 +60,7 @@ from soul_ao.bag.writer import BagWriter, qos_profile
 from soul_ao.errors import BagError, SoulAOError
 from soul_ao.frame_messages import FrameTracker
 from soul_ao.nodes import exit_codes
+from soul_ao.nodes.parent_watch import end_with_parent
 
 SYSTEM_TOPICS = ("/rosout", "/parameter_events")
 #: Shortest time between two take rounds [s]: messages arriving meanwhile wait in the readers' queues
@@ -68,6 +72,9 @@ STARTUP_DISCOVERY_S = 10.0
 STARTUP_DISCOVERY_PERIOD_S = 0.02
 DEFAULT_QOS_DEPTH = 10_000
 REPORT_KEY = "soul_ao.recorder.report"
+#: Seconds the recorder records on once its launcher is gone (the loop nodes, stopping too, publish
+#: their last telemetry batches meanwhile), before it finishes the bag.
+LAUNCHER_GONE_LINGER_S = 2.0
 
 
 def default_output() -> str:
@@ -508,6 +515,8 @@ def main(args: Sequence[str] | None = None) -> int:
         recorder = Recorder(options_from_node(node), node)
         signal.signal(signal.SIGINT, recorder.stop)
         signal.signal(signal.SIGTERM, recorder.stop)
+        # launcher gone: the loop nodes stop too; take their last telemetry, then finish the bag
+        end_with_parent(lambda: threading.Timer(LAUNCHER_GONE_LINGER_S, recorder.stop).start())
         try:
             recorder.spin()
             recorder.drain()
