@@ -37,17 +37,26 @@ def _start(env: dict[str, str]) -> subprocess.Popen:
     return proc
 
 
-def _wait_held(pid: int, timeout_s: float = 20.0) -> set[str]:
+def _wait_held(pid: int, timeout_s: float = 60.0) -> set[str]:
+    """The segments ``pid`` holds once it holds its own (not only the port segments): Fast DDS's
+    default transports include shared memory on one host, so a node that opens none is a failure."""
     t0 = time.monotonic()
     while time.monotonic() - t0 < timeout_s:
         names, _ = held_segments(pid)
         if any(not n.startswith("fastdds_port") for n in names):
             return names
         time.sleep(0.1)
-    pytest.skip("the node opened no Fast DDS shared-memory segment (another transport in use?)")
+    raise AssertionError(f"node {pid} opened no Fast DDS shared-memory segment within {timeout_s} s")
+
+
+def _shm_transport() -> bool:
+    """Whether this environment leaves Fast DDS its shared-memory transport (the default)."""
+    chosen = os.environ.get("FASTDDS_BUILTIN_TRANSPORTS", "DEFAULT").upper()
+    return "SHM" in chosen or chosen.startswith("DEFAULT") or chosen.startswith("LARGE_DATA")
 
 
 @pytest.mark.skipif(not SHM_DIR.is_dir(), reason="no /dev/shm")
+@pytest.mark.skipif(not _shm_transport(), reason="FASTDDS_BUILTIN_TRANSPORTS leaves out shared memory")
 def test_files_of_a_killed_node_are_removed_and_a_live_nodes_kept() -> None:
     from soul_ao.nodes.ros_env import ros_environment, unique_domain_id
 
@@ -58,7 +67,7 @@ def test_files_of_a_killed_node_are_removed_and_a_live_nodes_kept() -> None:
     try:
         killed_names = _wait_held(killed.pid)
         live_names = _wait_held(live.pid)
-        time.sleep(0.5)  # the tracker samples both
+        tracker.sample()  # (the background thread samples too; this makes sure it saw both now)
         os.killpg(killed.pid, signal.SIGKILL)
         killed.wait(timeout=10)
         assert all((SHM_DIR / n).exists() for n in killed_names)  # SIGKILL left them behind
