@@ -13,7 +13,9 @@ progress of a first calibration), starts ``turbulence_source``, ``wfs_camera``, 
   report when recording.
 
 It stops every node cleanly (or after ``--frames N``). A node that dies is named, and the others are
-stopped: nothing is left running. While it runs, ``soul-ao param`` calls go through its gateway
+stopped: nothing is left running; with ``--respawn`` it is started again instead, and a recorder
+that dies (a full disk) is named while the loop goes on; a node that stops reporting is named
+(:mod:`soul_ao.commands.up_faults`). While it runs, ``soul-ao param`` calls go through its gateway
 (a client the nodes have discovered already: ~0.1 s a call instead of 0.1-3 s).
 """
 
@@ -30,6 +32,7 @@ from typing import Any, Iterator, Mapping, Sequence, TextIO
 import numpy as np
 
 from soul_ao.commands.common import add_config_arguments, config_from_args
+from soul_ao.commands.up_faults import FaultHandler
 from soul_ao.nodes import exit_codes
 
 HELP = "run the loop as ROS 2 nodes (one process each, or composed) and show its state; Ctrl-C stops all"
@@ -80,6 +83,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="live view address (default 127.0.0.1; 0.0.0.0 to be seen from other machines)")
     parser.add_argument("--view-rate", type=float, default=None,
                         help="live view messages per topic per second (default 15)")
+    parser.add_argument("--respawn", action="store_true",
+                        help="start a loop node that dies again (at most 5 times); it rejoins the loop, the "
+                             "restart is printed and recorded (loop_events)")
     parser.add_argument("--compose", choices=tuple(COMPOSITIONS), default="none",
                         help="loop nodes per process: none (one process each, default), two (turbulence + WFS, "
                              "controller + ASM: fastest real time on two cores), one (all four)")
@@ -406,7 +412,7 @@ def main(args: argparse.Namespace) -> int:
                       composed=COMPOSITIONS[args.compose])
     if args.view:
         graph.add_node("live_view", parameters=view_parameters(args))
-    monitor = gateway = None
+    monitor = gateway = faults = None
     status = 0
     started = time.monotonic()
     how = "stopped"
@@ -419,6 +425,7 @@ def main(args: argparse.Namespace) -> int:
         print(f"started {', '.join(f'{n.name} (pid {n.pid})' for n in graph.nodes)}; "
               f"{args.pacing}, namespace {args.namespace}", file=sys.stderr)
         monitor = LoopMonitor(["strehl"], namespace=args.namespace, domain_id=args.domain_id, keep_values=False)
+        faults = FaultHandler(graph, monitor, respawn=args.respawn)
         gateway = _start_gateway(args, [name for n in graph.nodes if n.name != "live_view"
                                         for name in (n.hosted or (n.name,))])
         view_said = not args.view
@@ -445,7 +452,12 @@ def main(args: argparse.Namespace) -> int:
             if args.frames and finished >= set(LOOP_NODES):       # the recorder is stopped below
                 how = "done"
                 break
-            failed = [(n, rc) for n, rc in dead if rc not in exit_codes.FINISHED_CODES or not args.frames]
+            failed = [(n, rc) for n, rc in dead if (rc not in exit_codes.FINISHED_CODES or not args.frames)
+                      and n not in faults.lost]
+            for name, rc in list(failed):            # respawned, or not vital (up_faults): the run goes on
+                if (line := faults.survive(name, rc, "\n".join(graph.log(name).splitlines()[-5:]))) is not None:
+                    print(line, file=sys.stderr, flush=True)
+                    failed.remove((name, rc))
             if failed:
                 for name, rc in failed:
                     print(f"soul-ao up: node {name} DIED (exit code {rc}); last log lines:\n"
@@ -460,6 +472,10 @@ def main(args: argparse.Namespace) -> int:
             if "strehl" in monitor.last:
                 if waiting.shown:
                     waiting.end()
+                with monitor._lock:       # (the messages themselves: SilenceWatch tells a new one by identity)
+                    reports = dict(monitor.diagnostics)
+                for line in faults.silence.update(reports, now):
+                    print(line, file=sys.stderr, flush=True)
                 frame, values = monitor.last["strehl"]
                 last_values, last_frame_seen = (float(values[0]), float(values[1])), frame
                 shown_rate = 0.0 if last_frame is None else (frame - last_frame) / (now - last_t)
@@ -513,6 +529,10 @@ def main(args: argparse.Namespace) -> int:
         for name, rc in codes.items():
             if rc == exit_codes.TEARDOWN_CUT:
                 print(f"soul-ao up: warning: node {name} {exit_codes.describe(rc)}", file=sys.stderr)
+        if faults is not None and faults.lost:
+            print(f"soul-ao up: the run went on without {', '.join(faults.lost)}, which died: exit code 1",
+                  file=sys.stderr)
+            status = 1
         left = [n for n, rc in codes.items() if rc is None]
         if left:
             print(f"soul-ao up: could not stop {', '.join(left)}", file=sys.stderr)
