@@ -243,9 +243,11 @@ def start_asm_and_see_it_publish(exe, env, command_prefix=()):
 
 def test_executable_found_as_ros2_run_finds_it_starts_and_publishes(cache_env, tmp_path):
     """`ros2 run soul_ao asm` resolution (ament index + lib/soul_ao), then start it and see it publish."""
+    from soul_ao.nodes.ros_env import RosLookupError
+
     try:
         exe = find_executable("soul_ao", "asm")
-    except Exception as err:  # noqa: BLE001
+    except RosLookupError as err:          # (any other error is a failure, not a skip)
         pytest.skip(f"soul_ao not installed as a ROS package in this prefix: {err}")
     start_asm_and_see_it_publish(exe, {**ros_environment(), **cache_env, "OPENBLAS_NUM_THREADS": "1"})
 

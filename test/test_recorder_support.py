@@ -38,7 +38,9 @@ FAKE_LOOP = textwrap.dedent(
     specs = {specs!r}
     rclpy.init()
     node = Node('fake_loop', namespace='/soul')
-    qos = QoSProfile(depth=16, durability=DurabilityPolicy.TRANSIENT_LOCAL)
+    # 1 s of history (1000 frames at 1 kHz): a reliable reader that falls behind by less loses
+    # nothing, so "recorded = published" tests the recorder, not the machine's load (16 frames did)
+    qos = QoSProfile(depth=1000, durability=DurabilityPolicy.TRANSIENT_LOCAL)
     pubs = {{name: node.create_publisher(Float32MultiArray, name, qos) for name in specs}}
     deadline = time.monotonic() + 30
     while any(p.get_subscription_count() < 1 for p in pubs.values()):

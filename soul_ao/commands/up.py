@@ -529,9 +529,8 @@ def main(args: argparse.Namespace) -> int:
         for name, rc in codes.items():
             if rc == exit_codes.TEARDOWN_CUT:
                 print(f"soul-ao up: warning: node {name} {exit_codes.describe(rc)}", file=sys.stderr)
-        if faults is not None and faults.lost:
-            print(f"soul-ao up: the run went on without {', '.join(faults.lost)}, which died: exit code 1",
-                  file=sys.stderr)
+        if faults is not None and (died := [n for n, rc in faults.lost.items() if rc]):
+            print(f"soul-ao up: the run went on without {', '.join(died)}, which died: exit code 1", file=sys.stderr)
             status = 1
         left = [n for n, rc in codes.items() if rc is None]
         if left:

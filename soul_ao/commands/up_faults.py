@@ -117,7 +117,8 @@ class FaultHandler:
         self.silence = SilenceWatch((f"{monitor.namespace}/{n}" for p in graph.nodes if p.name not in NOT_VITAL
                                      for n in (p.hosted or (p.name,))),
                                     last_frame=graph.max_frames - 1 if graph.max_frames else None)
-        #: processes that died and were let go (the recorder after a full disk): the run still fails
+        #: processes that ended and were let go, with their exit codes (the recorder after a full
+        #: disk: 2); ``up`` exits 1 at the end if one of them failed
         self.lost: dict[str, int] = {}
 
     def survive(self, name: str, code: int, log_tail: str) -> str | None:
@@ -125,8 +126,8 @@ class FaultHandler:
         (respawned, or not vital), else None (``up`` stops the graph and names it)."""
         if name in NOT_VITAL:
             self.lost[name] = code
-            return (f"soul-ao up: {name} DIED (exit code {code}); the loop goes on without it. "
-                    f"Last log lines:\n{log_tail}")
+            return (f"soul-ao up: {name} {'DIED' if code else 'ended'} (exit code {code}); the loop goes on without "
+                    f"it. Last log lines:\n{log_tail}")
         if self.respawner is not None and self.respawner.can_respawn(name, code):
             for hosted in (self.respawner.graph.node(name).hosted or (name,)):
                 self.silence.forget(f"{self.monitor.namespace}/{hosted}")
