@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import resource
 import signal
-import time
 from pathlib import Path
 
 import numpy as np
@@ -160,11 +159,10 @@ def test_unwritable_path_is_reported_at_once(tmp_path: Path) -> None:
     with processes() as procs:
         rec = start(recorder_cmd("-o", str(blocker / "bag")), env)
         procs.append(rec)
-        t = time.monotonic()
-        _, err = rec.communicate(timeout=30)
+        out, err = rec.communicate(timeout=30)
     assert rec.returncode == 2
     assert f"cannot create bag directory {blocker / 'bag'}" in err
-    assert time.monotonic() - t < 30
+    assert "recording" not in out + err           # at once: before it discovered or recorded anything
 
 
 def test_full_disk_stops_recorder_with_message(tmp_path: Path) -> None:
