@@ -55,3 +55,41 @@ def _clean_fastdds_shm_after_test(fastdds_shm_tracker):
     if fastdds_shm_tracker is not None and fastdds_shm_tracker.pending():
         fastdds_shm_tracker.sample()
         fastdds_shm_tracker.clean()
+
+
+#: Where every skip must be expected (CI with everything installed): the skip reasons allowed, as
+#: comma-separated substrings (e.g. ``SOUL_AO_ALLOWED_SKIPS="no npm,colcon not installed"``; empty:
+#: no skip allowed). Any other skip fails the run, so a skip cannot hide a failure there. Unset: skips
+#: are only reported (``-rs``).
+ALLOWED_SKIPS_ENV = "SOUL_AO_ALLOWED_SKIPS"
+
+
+def unexpected_skips(reports, allowed: str | None) -> list[str]:
+    """The skip reports (``nodeid: reason``) that no substring of ``allowed`` names (None: none are unexpected)."""
+    if allowed is None:
+        return []
+    names = [a.strip() for a in allowed.split(",") if a.strip()]
+    out = []
+    for report in reports:
+        reason = str(report.longrepr[2]) if isinstance(report.longrepr, tuple) else str(report.longrepr)
+        if not any(name in reason for name in names):
+            out.append(f"{report.nodeid}: {reason}")
+    return out
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_sessionfinish(session, exitstatus):
+    reporter = session.config.pluginmanager.get_plugin("terminalreporter")
+    skipped = reporter.stats.get("skipped", []) if reporter is not None else []
+    session.config._soul_ao_unexpected_skips = unexpected_skips(skipped, os.environ.get(ALLOWED_SKIPS_ENV))
+    if session.config._soul_ao_unexpected_skips and exitstatus == 0:
+        session.exitstatus = 1
+
+
+def pytest_terminal_summary(terminalreporter, exitstatus, config):
+    unexpected = getattr(config, "_soul_ao_unexpected_skips", [])
+    if unexpected:
+        terminalreporter.write_line(f"{len(unexpected)} skip(s) not allowed by {ALLOWED_SKIPS_ENV}: the run fails",
+                                    red=True)
+        for line in unexpected:
+            terminalreporter.write_line(f"  {line}")
