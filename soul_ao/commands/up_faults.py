@@ -4,12 +4,13 @@
   :data:`SILENT_S` is named (stopped with SIGSTOP, hung in a call, its machine starved), and named
   again when it reports again. In lock-step one stopped node stalls the loop; the others still report.
 - :class:`Respawner` (``up --respawn``): a loop process that dies (a signal, a crash; not a refused
-  configuration, exit code 2, which would only die again) is started again, at most
-  :data:`MAX_RESPAWNS` times per process, as launch's ``respawn=True``. It rejoins from the topics'
-  transient-local history (see :mod:`soul_ao.nodes.graph`); its state is new: a controller restarts
-  from zero modal state, as a real RTC restart does (the loop reopens and closes). The restart goes
-  on ``loop_events`` as a ``respawned`` event (the frame the loop had reached, the exit code), so
-  that it is printed and recorded in the bag; the node's own ``started`` event says where it rejoined.
+  configuration, exit code 2, which would only die again, nor one that died at the run's last frame)
+  is started again, at most :data:`MAX_RESPAWNS` times per process, as launch's ``respawn=True``. It
+  rejoins from the topics' transient-local history (see :mod:`soul_ao.nodes.graph`); its state is
+  new: a controller restarts from zero modal state, as a real RTC restart does (the loop reopens and
+  closes). The restart goes on ``loop_events`` as a ``respawned`` event (the frame the loop had
+  reached, the exit code), so that it is printed and recorded in the bag; the node's own ``started``
+  event says where it rejoined.
 - A recorder that dies (a full disk: it exits 2 naming the file) is named and the loop goes on
   unrecorded: losing the recording must not stop the telescope's loop.
 """
@@ -87,9 +88,13 @@ class Respawner:
         self.graph, self.monitor, self.max_respawns = graph, monitor, max_respawns
         self._events = monitor.node.create_publisher(String, f"{monitor.namespace}/{EVENTS_TOPIC}", EVENTS_QOS)
 
-    def can_respawn(self, name: str, code: int) -> bool:
+    def can_respawn(self, name: str, code: int, frame: int | None) -> bool:
+        """Not a node that refused its configuration, finished, or died once the loop had reached its
+        last frame (``--frames``: the others have left; it would wait for them for ever)."""
         node = self.graph.node(name)
-        return code != exit_codes.ERROR and code not in exit_codes.FINISHED_CODES and node.restarts < self.max_respawns
+        at_end = bool(self.graph.max_frames) and frame is not None and frame >= self.graph.max_frames - 1
+        return (code != exit_codes.ERROR and code not in exit_codes.FINISHED_CODES and not at_end
+                and node.restarts < self.max_respawns)
 
     def respawn(self, name: str, code: int, frame: int | None) -> str:
         """Start ``name`` again, publish the ``respawned`` event; return the line to print."""
@@ -128,9 +133,9 @@ class FaultHandler:
             self.lost[name] = code
             return (f"soul-ao up: {name} {'DIED' if code else 'ended'} (exit code {code}); the loop goes on without "
                     f"it. Last log lines:\n{log_tail}")
-        if self.respawner is not None and self.respawner.can_respawn(name, code):
+        frame = self.monitor.last["strehl"][0] if "strehl" in self.monitor.last else None
+        if self.respawner is not None and self.respawner.can_respawn(name, code, frame):
             for hosted in (self.respawner.graph.node(name).hosted or (name,)):
                 self.silence.forget(f"{self.monitor.namespace}/{hosted}")
-            frame = self.monitor.last["strehl"][0] if "strehl" in self.monitor.last else None
             return self.respawner.respawn(name, code, frame)
         return None
