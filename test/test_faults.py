@@ -42,6 +42,7 @@ OUTPUTS = {"turbulence_source": "turbulence_modes", "wfs_camera": "slopes", "con
 LOOP_TOPICS = (*OUTPUTS.values(), "actuator_commands", "residual_modes", "strehl")
 #: Real time here: slow enough for two loaded cores (the faults, not the speed, are under test).
 REALTIME = ("--pacing", "realtime", "--set", "loop.frame_rate_hz=200")
+LOCKSTEP = ("--pacing", "lockstep")
 #: Seconds ``up`` may take to leave once a node died (stop the others, the recorder's bag, the report).
 LEAVE_BOUND_S = 60
 
@@ -177,7 +178,7 @@ def assert_bag_holds_every_frame(bag: Path, *, lockstep: bool) -> dict[str, dict
 
 # --- the launcher killed ------------------------------------------------------------------------
 def test_up_killed_with_sigkill_takes_every_node_with_it_and_the_recorder_finishes_the_bag(env, tmp_path):
-    up = Up(env, tmp_path, "--record")
+    up = Up(env, tmp_path, "--record", *LOCKSTEP)
     pids = up.pids()
     try:
         up.frame(120, above=20)
@@ -203,7 +204,7 @@ def test_up_killed_with_sigkill_takes_every_node_with_it_and_the_recorder_finish
 @pytest.mark.parametrize("pacing", ["lockstep", "realtime"])
 @pytest.mark.parametrize("node", LOOP_NODES)
 def test_a_loop_node_killed_is_named_the_others_stop_and_the_bag_ends_where_it_died(env, tmp_path, node, pacing):
-    with running(env, tmp_path, "--record", *(REALTIME if pacing == "realtime" else ())) as (up, pids):
+    with running(env, tmp_path, "--record", *(REALTIME if pacing == "realtime" else LOCKSTEP)) as (up, pids):
         up.frame(120, above=20)
         os.kill(pids[node], signal.SIGKILL)
         code = up.leave()
@@ -221,7 +222,7 @@ def test_a_loop_node_killed_is_named_the_others_stop_and_the_bag_ends_where_it_d
 @pytest.mark.parametrize("node", LOOP_NODES)
 def test_a_loop_node_stopped_then_continued_is_named_silent_and_the_loop_resumes(env, tmp_path, node, pacing):
     fqn = f"{NAMESPACE}/{node}"
-    with running(env, tmp_path, "--record", *(REALTIME if pacing == "realtime" else ())) as (up, pids):
+    with running(env, tmp_path, "--record", *(REALTIME if pacing == "realtime" else LOCKSTEP)) as (up, pids):
         up.frame(120, above=20)
         os.kill(pids[node], signal.SIGSTOP)
         try:
@@ -244,7 +245,7 @@ def test_a_loop_node_stopped_then_continued_is_named_silent_and_the_loop_resumes
 def test_respawn_restarts_a_killed_controller_from_zero_state_the_loop_closes_again_and_the_bag_says_so(
         env, tmp_path):
     n_frames = 600
-    with running(env, tmp_path, "--record", "--respawn", "--frames", str(n_frames)) as (up, pids):
+    with running(env, tmp_path, "--record", "--respawn", "--frames", str(n_frames), *LOCKSTEP) as (up, pids):
         up.frame(120, above=60)
         os.kill(pids["controller"], signal.SIGKILL)
         code = up.leave(180)
@@ -299,7 +300,7 @@ def test_a_full_disk_stops_the_recorder_naming_its_file_the_loop_runs_on_and_the
     from soul_ao.cli import main as cli
 
     n_frames = 600
-    up = Up(env, small_disk, "--record", "--frames", str(n_frames))
+    up = Up(env, small_disk, "--record", "--frames", str(n_frames), *LOCKSTEP)
     try:
         code = up.leave(180)
     finally:

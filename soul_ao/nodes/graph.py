@@ -36,7 +36,8 @@ from typing import Any, Sequence
 import yaml
 
 from soul_ao.errors import SoulAOError
-from soul_ao.nodes import exit_codes
+from soul_ao.nodes import exit_codes, scheduling
+from soul_ao.nodes.pacing import check_pacing
 from soul_ao.nodes.parent_watch import launcher_environment
 from soul_ao.nodes.ros_env import ros_environment
 
@@ -81,7 +82,7 @@ class LoopGraph:
         config_path: YAML file over the built-in default configuration (None = default).
         overrides: ``key=value`` configuration overrides (the nodes' ``overrides`` parameter).
         namespace: ROS namespace of every node and topic.
-        pacing: ``lockstep`` or ``realtime``.
+        pacing: ``lockstep``, ``paced`` or ``realtime`` (:mod:`soul_ao.nodes.pacing`).
         domain_id: ROS_DOMAIN_ID of the processes (None = inherit).
         with_recorder: also start the ``recorder`` node.
         composed: run loop nodes composed (``soul_ao.nodes.composed``, one executor per process)
@@ -95,6 +96,16 @@ class LoopGraph:
         node_parameters: per-node parameters, ``{"controller": {"gain_scale": 0.5}}``.
         log_dir: where the node logs go (default: a temporary folder removed at stop).
         env: more environment variables for the processes.
+        rt_priority: 0 (normal scheduling) or the SCHED_FIFO priority of the loop nodes' processes; the
+            recorder runs :data:`soul_ao.nodes.scheduling.RECORDER_BELOW` below it, the live view at
+            normal priority (:mod:`soul_ao.nodes.scheduling`; where the OS does not permit it, each
+            process says so in its log and runs at normal priority).
+        cpus: process (or loop node) name -> the CPUs it is pinned to, e.g. ``{"controller": (1,)}``.
+        recorder_composed: with ``with_recorder``, the recorder joins the turbulence source's
+            process (:mod:`soul_ao.nodes.composed_recorder`: that process's topics reach the bag
+            without DDS, the others through DDS); False: it runs in a process of its own. (The
+            source's process, so that the source can tell that every loop topic is recorded before
+            frame 0: its own topics from the bus, the others from the recorder's DDS readers.)
         launch_prefix: process name -> the command its command line is run under, e.g.
             ``{"controller": ["ip", "netns", "exec", "soul_b"]}`` (a network namespace: the graph
             across two "hosts" on one machine); the prefix must exec the command (same pid), so
@@ -103,13 +114,19 @@ class LoopGraph:
 
     def __init__(self, config_path: str | os.PathLike[str] | None = None, overrides: Sequence[str] = (), *,
                  namespace: str = "/soul", pacing: str = "lockstep", domain_id: int | None = None,
+                 rt_priority: int = 0, cpus: dict[str, Sequence[int]] | None = None,
+                 recorder_composed: bool = False,
                  with_recorder: bool = False, observers: int = 0, extra_ros_args: Sequence[str] = (), max_frames: int = 0,
                  composed: bool | Sequence[Sequence[str]] = False,
                  node_parameters: dict[str, dict[str, Any]] | None = None,
                  log_dir: str | os.PathLike[str] | None = None, env: dict[str, str] | None = None,
                  launch_prefix: dict[str, Sequence[str]] | None = None) -> None:
-        if pacing not in ("lockstep", "realtime"):
-            raise GraphError(f"pacing must be lockstep or realtime, got {pacing!r}")
+        try:
+            check_pacing(pacing)
+            scheduling.check_priority(rt_priority)
+            affinity = {name: scheduling.check_cpus(c) for name, c in (cpus or {}).items()}
+        except (ValueError, scheduling.SchedulingError) as err:
+            raise GraphError(str(err)) from err
         self.config_path = "" if config_path is None else str(Path(config_path).resolve())
         self.overrides = [str(o) for o in overrides]
         self.namespace = namespace if namespace.startswith("/") else "/" + namespace
@@ -130,21 +147,54 @@ class LoopGraph:
         loop = [NodeProcess("+".join(g), "soul_ao.nodes.composed", tuple(g)) for g in groups] + \
             [NodeProcess(n, NODE_MODULES[n]) for n in LOOP_NODES if n not in grouped]
         self.nodes: list[NodeProcess] = [*loop, *([NodeProcess("recorder", NODE_MODULES["recorder"])]
-                                                  if with_recorder else [])]
+                                                  if with_recorder and not recorder_composed else [])]
+        if with_recorder and recorder_composed:
+            self._compose_recorder("turbulence_source")
         # The loop waits for its observers' subscriptions, so they see it from frame 0.
-        audience = 1 + int(observers) + int(with_recorder)
+        # (a recorder in the turbulence source's own process reads its topics without a DDS reader)
+        recorder_beside_source = with_recorder and "recorder" in self.node("turbulence_source").hosted
+        audience = 1 + int(observers) + int(with_recorder and not recorder_beside_source)
         source = self.parameters.setdefault("turbulence_source", {})
         if audience > 1:
             source.setdefault("wait_for_subscribers", audience)
         if with_recorder:                         # and the recorder has a reader on every topic
             source.setdefault("wait_for_recorder", True)
+        self._schedule(int(rt_priority), affinity)
         self._params_file: Path | None = None
         self.launch_prefix = {name: list(prefix) for name, prefix in (launch_prefix or {}).items()}
 
+    def _compose_recorder(self, host: str) -> None:
+        """Move the recorder into the process that runs loop node ``host`` (named by its nodes)."""
+        process = self.node(host)
+        hosted = (*(process.hosted or (process.name,)), "recorder")
+        process.name, process.module, process.hosted = "+".join(hosted), "soul_ao.nodes.composed", hosted
+
+    def _schedule(self, rt_priority: int, affinity: dict[str, tuple[int, ...]]) -> None:
+        """Write ``rt_priority`` and ``cpus`` into the per-node parameters (a composed process applies
+        the highest priority and the union of the CPUs of the nodes it hosts)."""
+        hosted_by = {name: n for n in self.nodes for name in (n.hosted or (n.name,))}
+        unknown = set(affinity) - {n.name for n in self.nodes} - set(hosted_by)
+        if unknown:
+            raise GraphError(f"cpus: no process {sorted(unknown)} in this graph "
+                             f"(processes: {', '.join(n.name for n in self.nodes)})")
+        self.rt_priority = rt_priority
+        for name, node in hosted_by.items():
+            params = self.parameters.setdefault(name, {})
+            if rt_priority:
+                below = max(scheduling.priority_range()[0], rt_priority - scheduling.RECORDER_BELOW)
+                params.setdefault("rt_priority", below if name == "recorder" else rt_priority)
+            cpus = sorted({*affinity.get(name, ()), *affinity.get(node.name, ())})
+            if cpus:
+                params.setdefault("cpus", scheduling.format_cpus(cpus))
+
     # --- nodes -----------------------------------------------------------------------------------
     def node(self, name: str) -> NodeProcess:
+        """The process named ``name``, or the composed process that runs the node ``name``."""
         for node in self.nodes:
             if node.name == name:
+                return node
+        for node in self.nodes:
+            if name in node.hosted:
                 return node
         raise GraphError(f"no node {name!r} in the graph (nodes: {', '.join(n.name for n in self.nodes)})")
 
@@ -180,8 +230,8 @@ class LoopGraph:
         node.log_path = self.log_dir / f"{node.name}.log"
         log = open(node.log_path, "ab")
         try:
-            node.process = subprocess.Popen(self.command(node), env={**self.env, **launcher_environment()}, stdout=log, stderr=subprocess.STDOUT,
-                                            stdin=subprocess.DEVNULL, start_new_session=True)
+            node.process = subprocess.Popen(self.command(node), env={**self.env, **launcher_environment()}, stdout=log,
+                                            stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, start_new_session=True)
         finally:
             log.close()
 

@@ -17,8 +17,10 @@ from soul_ao.config import SoulConfig, load_config
 COMMON_PARAMETERS: tuple[tuple[str, str, str, str], ...] = (
     ("config_file", "string", "''", "YAML file over the built-in default configuration ('' = default)"),
     ("overrides", "string[]", "unset", "configuration overrides 'key=value', e.g. ['seed=3']"),
-    ("pacing", "string", "lockstep", "lockstep | realtime"),
+    ("pacing", "string", "lockstep", "lockstep | paced (lock-step at the rate) | realtime"),
     ("max_frames", "int", "0", "stop after this many frames (0 = run forever)"),
+    ("rt_priority", "int", "0", "SCHED_FIFO priority 1-99 of every thread of the process (0 = normal scheduling)"),
+    ("cpus", "string", "''", "CPUs to pin the process to, e.g. '1' or '0-1' ('' = any)"),
 )
 
 
@@ -51,8 +53,11 @@ def _turbulence_source(c: SoulConfig) -> dict[str, Any]:
         ],
         "inputs": [("actuator_positions", f"({a},) actuators", "lockstep: frame k is published once positions of "
                     "frame k were seen")],
-        "outputs": [("turbulence_opd", f"({n}, {n}) rows, columns", "nm OPD, 0 outside the pupil, every frame"),
-                    ("turbulence_modes", f"({m},) modes", "nm rms OPD per KL mode, every frame")],
+        "outputs": [("turbulence_opd", f"({n}, {n}) rows, columns", "nm OPD, 0 outside the pupil, every frame "
+                     f"(fast model, mirror registered: every {c.telemetry.image_every_frames} frames)"),
+                    ("turbulence_modes", f"({m},) modes", "nm rms OPD per KL mode, every frame"),
+                    ("turbulence_variance", "(1,) values", "nm^2: variance of the OPD over the pupil, piston "
+                     "removed, every frame")],
     }
 
 
@@ -70,8 +75,10 @@ def _wfs_camera(c: SoulConfig) -> dict[str, Any]:
             ("read_noise_e", "double", _fmt(c.detector.read_noise_e), "detector read noise [e- rms] (live)"),
             ("excess_noise", "bool", _fmt(c.detector.excess_noise), "EMCCD excess noise on (live)"),
         ],
-        "inputs": [("turbulence_opd", f"({n}, {n}) rows, columns", "frame k"),
+        "inputs": [("turbulence_opd", f"({n}, {n}) rows, columns", "frame k (not read by the fast model with "
+                    "the mirror registered)"),
                    ("turbulence_modes", f"({m},) modes", "frame k"),
+                   ("turbulence_variance", "(1,) values", "frame k"),
                    ("actuator_positions", f"({a},) actuators", "frame k: the shape held during frame k")],
         "outputs": outputs,
     }
