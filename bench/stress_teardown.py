@@ -1,0 +1,102 @@
+"""Catch the rare hung ROS teardown of a node process with a native stack (issue 17 item 2).
+
+Runs short lock-step graphs (the graph tests' small system) one after another, for ``--minutes``.
+Every node process that has logged "run complete ... leaving ROS" (the line before its ROS teardown)
+and is still alive ``--hang-s`` later is caught: ``py-spy dump --native`` (Python and C frames of
+every thread) and ``gdb`` (``thread apply all bt``) write its stacks to ``--out``, before the
+teardown cut (10 + 2 s) ends it. Prints one line per graph and a summary: graphs run, node exits
+by code, teardown times (log line to exit), hangs caught.
+
+Usage: ``python bench/stress_teardown.py --minutes 20 --out /tmp/teardown`` (py-spy: ``pip install
+py-spy``; ptrace must be allowed: root, or ``kernel.yama.ptrace_scope=0``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from collections import Counter
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "test"))
+
+LEAVING = "run complete: every frame published; leaving ROS"
+
+
+def native_stacks(pid: int, out: Path) -> None:
+    """py-spy and gdb stacks of ``pid`` into ``out``/stacks-PID.txt."""
+    parts = []
+    py_spy = shutil.which("py-spy") or str(Path(sys.executable).with_name("py-spy"))
+    for command in ([py_spy, "dump", "--native", "--pid", str(pid)],
+                    ["gdb", "-p", str(pid), "-batch", "-ex", "thread apply all bt"]):
+        try:
+            done = subprocess.run(command, capture_output=True, text=True, timeout=60)
+            parts.append(f"$ {' '.join(command)}\n{done.stdout}\n{done.stderr}")
+        except (OSError, subprocess.TimeoutExpired) as err:
+            parts.append(f"$ {' '.join(command)}\nfailed: {err}")
+    (out / f"stacks-{pid}.txt").write_text("\n".join(parts))
+
+
+def main() -> int:
+    from graph_support import calibration_cache, domain
+    from soul_ao.nodes.graph import LoopGraph
+    from test_nodes_graph import SMALL
+
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--minutes", type=float, default=20.0)
+    p.add_argument("--frames", type=int, default=30)
+    p.add_argument("--hang-s", type=float, default=3.0, help="a teardown longer than this is caught")
+    p.add_argument("--out", default="/tmp/soul_ao_teardown")
+    args = p.parse_args()
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    codes: Counter[int] = Counter()
+    teardown_s: list[float] = []
+    caught: list[str] = []
+    graphs = 0
+    with tempfile.TemporaryDirectory() as cache, calibration_cache(Path(cache), SMALL) as env:
+        end = time.monotonic() + 60 * args.minutes
+        while time.monotonic() < end:
+            graphs += 1
+            logs = out / f"graph-{graphs}"
+            leaving_at: dict[str, float] = {}
+            hung: list[str] = []
+            exited_at: dict[str, float] = {}
+            with LoopGraph(overrides=SMALL, namespace=f"/stress{os.getpid()}", domain_id=domain(),
+                           max_frames=args.frames, env=env, log_dir=logs) as graph:
+                deadline = time.monotonic() + 120
+                while graph.running() and time.monotonic() < deadline:
+                    now = time.monotonic()
+                    for node in graph.nodes:
+                        if node.name not in leaving_at and LEAVING in graph.log(node.name):
+                            leaving_at[node.name] = now
+                        if node.name in leaving_at and node.returncode() is None and \
+                                now - leaving_at[node.name] > args.hang_s and node.name not in hung:
+                            native_stacks(node.pid, out)
+                            hung.append(node.name)
+                            caught.append(f"graph {graphs}: {node.name}")
+                            print(f"graph {graphs}: {node.name} (pid {node.pid}) hung in its teardown: stacks in "
+                                  f"{out}/stacks-{node.pid}.txt", flush=True)
+                        if node.returncode() is not None and node.name not in exited_at:
+                            exited_at[node.name] = now
+                    time.sleep(0.02)
+                for name, rc in graph.poll():
+                    codes[rc] += 1
+                    if name in leaving_at and name in exited_at:
+                        teardown_s.append(exited_at[name] - leaving_at[name])
+            if not hung:
+                shutil.rmtree(logs, ignore_errors=True)
+            print(f"graph {graphs}: exit codes {sorted(rc for _, rc in graph.poll())}", flush=True)
+    t = sorted(teardown_s)
+    print(f"{graphs} graphs, node exits by code {dict(codes)}, hangs caught {len(caught)}; teardown (log line to "
+          f"exit, 20 ms polling): median {t[len(t) // 2]:.2f} s, max {t[-1]:.2f} s" if t else f"{graphs} graphs")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
