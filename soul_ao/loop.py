@@ -194,8 +194,8 @@ class RunSummary:
 
     def format(self) -> str:
         lines = [f"frames: {self.frames} ({self.counted_frames} counted), WFS model: {self.wfs_model}",
-                 f"long-exposure SR at {self.science_wavelength_nm:.0f} nm: {self.long_exposure_strehl:.3f}"
-                 f"  (Marechal estimate {self.marechal_strehl:.3f})",
+                 f"long-exposure SR at {self.science_wavelength_nm:.0f} nm (peak of the science camera's mean PSF): "
+                 f"{self.long_exposure_strehl:.3f}  (Marechal SR of the run's residual rms: {self.marechal_strehl:.3f})",
                  f"residual rms: {self.residual_rms_nm:.1f} nm (modal + fitting)"]
         lines += [f"  modes {name:>9}: {rms:8.1f} nm" for name, rms in self.mode_range_rms_nm.items()]
         lines.append(f"actuator force rms: {self.force_rms_n * 1e3:.2f} mN; frames with clipped commands: "

@@ -20,8 +20,9 @@ topics (namespace ``/soul`` by default) and with the same message layouts:
 Not recorded: ``/rosout`` (no ROS logger runs). Log and publish times are the wall-clock time at
 which each message is written (strictly increasing), so they say when the run computed a frame, not
 a real-time schedule. ``metadata.yaml`` ``custom_data`` holds the recorder's per-topic report (key
-:data:`soul_ao.nodes.recorder.REPORT_KEY`) and, under :data:`SOURCE_KEY`, that the bag comes from the
-in-process loop, with its configuration. Since the in-process loop and the lock-step graph give the
+:data:`soul_ao.nodes.recorder.REPORT_KEY`), under :data:`SOURCE_KEY`, that the bag comes from the
+in-process loop, with its configuration, and the run record as the graph's recorder writes it
+(:mod:`soul_ao.bag.run_info`). Since the in-process loop and the lock-step graph give the
 same bits for a seed, the two bags hold the same arrays frame for frame (``test_loop_recording``).
 """
 
@@ -37,6 +38,7 @@ import numpy as np
 import yaml
 
 from soul_ao.bag import schemas
+from soul_ao.bag.run_info import RUN_KEY, build_run_record, dump_run
 from soul_ao.bag.writer import BagWriter, qos_profile
 from soul_ao.errors import BagError
 from soul_ao.frame_messages import FrameTracker, encode_cdr
@@ -167,8 +169,16 @@ class LoopRecording:
         common = {"config_file": str(config_file), "pacing": "lockstep", "max_frames": int(max_frames)}
         if overrides:
             common["overrides"] = [str(o) for o in overrides]
+        started = {}
         for node, values in node_parameters(loop).items():
             self._parameter_event(node, {**common, **values}, new=True)
+            started[self.node_name(node)] = {**common, **values}
+        run = dump_run(build_run_record(config_file=str(config_file), overrides=overrides, pacing="lockstep",
+                                        max_frames=max_frames, composition="in-process LockstepLoop", config=config,
+                                        parameters=started, parameters_time_ns={n: self._last_ns for n in started},
+                                        configuration_source="the in-process loop's"))
+        self.writer.custom_data[RUN_KEY] = run
+        self.writer.metadata_records[RUN_KEY] = {"run": run}
         for node in node_parameters(loop):
             self.event(node, "started", loop.frame, pacing="lockstep")
         if loop.frame == 0:                           # the ASM's flat shape of frames 0 .. d-1

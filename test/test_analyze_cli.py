@@ -82,7 +82,7 @@ def test_analyze_recovers_known_variance_and_reports(runs, tmp_path: Path, capsy
     row = re.search(r"^\s+1-30\s+\S+\s+\S+\s+\S+\s+\S+\s+([0-9.]+)", out, re.M)
     assert row and float(row.group(1)) == pytest.approx(250.0, rel=0.05)
     # SR from the topic: mean of 0.5 + 1e-4 k over k = 0..1999 = 0.59995
-    assert re.search(r"long-exposure SR: 0\.599[89]|long-exposure SR: 0\.6000", out)
+    assert re.search(r"mean per-frame SR .*: 0\.599[89]|mean per-frame SR .*: 0\.6000", out)
     # force power = 672 x (0.01 N)^2 = 0.0672 N^2 within 2 %
     power = float(re.search(r"power ([0-9.e+-]+) N\^2 \(mean over frames of the sum over the 672 actuators", out).group(1))
     assert power == pytest.approx(672 * 1e-4, rel=0.02)
@@ -165,10 +165,10 @@ def test_compare_of_runs_of_different_lengths_uses_the_common_frames_and_fills_e
     assert "note: A has frames 0..1999, B 0..1199: both are compared over their common frames 0..1199 (1200)" in out
     assert f"A: {a} (1200 frames, 0..1199)" in out
     # every row has its difference filled: SR, residual variance, force RMS, force power
-    for row in ("SR (long exposure)", "residual variance [nm^2]", "force RMS [N]", "force power [N^2]"):
+    for row in ("SR (mean per-frame Marechal)", "residual variance [nm^2]", "force RMS [N]", "force power [N^2]"):
         assert re.search(rf"^{re.escape(row)}\s+\S+\s+\S+\s+[+-]\d+\.\d %$", out, re.M), (row, out)
     # SR of both from the topic: mean of 0.5 + 1e-4 k over k = 0..1199 = 0.55995 in both: 0.0 %
-    assert re.search(r"^SR \(long exposure\)\s+0\.5(599|600)\s+0\.5(599|600)\s+\+0\.0 %$", out, re.M), out
+    assert re.search(r"^SR \(mean per-frame Marechal\)\s+0\.5(599|600)\s+0\.5(599|600)\s+\+0\.0 %$", out, re.M), out
     # no frame in common: refused with the reason
     late = _write_run(tmp_path / "late", 1.0, seed=4, n_frames=300, first=3000)
     assert cli(["compare", str(a), str(late)]) == 2

@@ -105,7 +105,7 @@ def test_analyze_graph_bag(graph_bag, capsys) -> None:
     bag, _ = graph_bag
     assert cli(["analyze", str(bag), *sum((["--set", o] for o in OVERRIDES), []), "--nperseg", "64"]) == 0
     out = capsys.readouterr().out
-    assert "long-exposure SR" in out and "ASM forces: power" in out
+    assert "mean per-frame SR" in out and "ASM forces: power" in out
     # the loop closes: residual variance below the POL turbulence in the first mode group
     row = next(line for line in out.splitlines() if line.strip().startswith("1-30 "))
     res_var, pol_var = float(row.split()[1]), float(row.split()[3])

@@ -457,7 +457,7 @@ class Comparison:
 
         rows = [
             ("quantity", label_a, label_b, f"diff ({label_b} vs {label_a})"),
-            ("SR (long exposure)", fmt(self.long_exposure_strehl_a, ".4f"), fmt(self.long_exposure_strehl_b, ".4f"),
+            ("SR (mean per-frame Marechal)", fmt(self.long_exposure_strehl_a, ".4f"), fmt(self.long_exposure_strehl_b, ".4f"),
              pct(self.strehl_diff_percent)),
             ("residual variance [nm^2]", fmt(self.residual_variance_a, ".4g"), fmt(self.residual_variance_b, ".4g"),
              pct(self.residual_variance_diff_percent)),

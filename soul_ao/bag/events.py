@@ -20,6 +20,10 @@ import numpy as np
 from soul_ao.errors import BagError
 
 PARAMETER_EVENTS = "/parameter_events"
+#: Source of the parameters the recorder asked each node for at the start (the bag's run record).
+RECORDED_AT_START = "recorder:start"
+#: Sources of a node's starting values: the recorder's question, or a declaration it saw.
+START_SOURCES = (RECORDED_AT_START, "parameter_events:new")
 CONTROLLER_PARAMETERS = ("gain", "forgetting_factor", "gain_scale", "n_controlled", "loop_closed")
 
 # rcl_interfaces/msg/ParameterType
@@ -39,7 +43,8 @@ class ParameterChange:
         name: parameter name.
         value: the new value (python scalar or list).
         frame: loop frame at which it took effect (loop_events), or None (parameter_events).
-        source: ``'parameter_events'`` (declared: ``'parameter_events:new'``) or ``'loop_events'``.
+        source: ``'parameter_events'`` (declared: ``'parameter_events:new'``), ``'loop_events'``, or
+            ``'recorder:start'`` (the value the node gave the recorder at the start, :mod:`soul_ao.bag.run_info`).
     """
 
     time_ns: int
@@ -60,7 +65,8 @@ class ParameterChange:
         return repr(v)
 
 
-def _parameter_value(value: Any) -> Any:
+def parameter_value(value: Any) -> Any:
+    """The Python value of an rcl_interfaces/msg/ParameterValue (None when not set)."""
     field = _PARAMETER_VALUE_FIELDS.get(int(value.type))
     if field is None:
         return None
@@ -73,19 +79,27 @@ def _parameter_value(value: Any) -> Any:
 def read_parameter_timeline(path: str | os.PathLike[str]) -> list[ParameterChange]:
     """All parameter declarations and changes in the bag, sorted by log time.
 
-    Topics read when present: ``/parameter_events`` and every topic ending in ``loop_events``.
-    A bag with neither gives an empty list.
+    Read when present: the parameters of every node at the start from the bag's run record
+    (:data:`RECORDED_AT_START`, stamped with the time each node answered), ``/parameter_events`` and
+    every topic ending in ``loop_events``. A bag with none of them gives an empty list.
 
     Raises:
         BagError: the bag is unreadable.
     """
     from soul_ao.bag.cdr import decode_message
     from soul_ao.bag.reader import iter_raw, open_bag
+    from soul_ao.bag.run_info import read_run
 
     info = open_bag(path)
     topics = [t for t in info.topics if t == PARAMETER_EVENTS or t.endswith("/loop_events")]
     out: list[ParameterChange] = []
+    run = read_run(path)
+    if run is not None:
+        for node, values in run.parameters.items():
+            t = int(run.parameters_time_ns.get(node, info.start_time_ns))
+            out.extend(ParameterChange(t, node, name, value, None, RECORDED_AT_START) for name, value in values.items())
     if not topics:
+        out.sort(key=lambda c: c.time_ns)
         return out
     for topic, log_ns, raw in iter_raw(path, topics):
         if topic == PARAMETER_EVENTS:
@@ -93,7 +107,7 @@ def read_parameter_timeline(path: str | os.PathLike[str]) -> list[ParameterChang
             node = msg.node
             for kind, params in (("new", msg.new_parameters), ("changed", msg.changed_parameters)):
                 for p in params:
-                    out.append(ParameterChange(int(log_ns), node, p.name, _parameter_value(p.value), None,
+                    out.append(ParameterChange(int(log_ns), node, p.name, parameter_value(p.value), None,
                                                f"parameter_events:{kind}"))
         else:
             msg = decode_message(raw, info.topics[topic].type_name)
@@ -203,12 +217,20 @@ def _same(a: Any, b: Any) -> bool:
 def split_timeline(timeline: list[ParameterChange]) -> tuple[list[ParameterChange], list[RunChange]]:
     """(starting values, changes during the run) of a timeline.
 
-    Starting values: the declarations (``parameter_events:new``), ROS-internal parameters
-    (:data:`ROS_INTERNAL_PARAMETERS`) left out. Changes: each ``/parameter_events`` change paired with
+    Starting values: what each node gave the recorder at the start, else the declarations
+    (``parameter_events:new``), once per node and name, ROS-internal parameters (:data:`ROS_INTERNAL_PARAMETERS`)
+    left out. Changes: each ``/parameter_events`` change paired with
     the ``loop_events`` entry of the same node, name and value that followed it (the frame it took
     effect at); a loop_events entry without a recorded set, or a set never applied, stands alone.
     """
-    starting = [c for c in timeline if c.source == "parameter_events:new" and c.name not in ROS_INTERNAL_PARAMETERS]
+    seen: set[tuple[str, str]] = set()
+    starting = []
+    for c in sorted((c for c in timeline if c.source in START_SOURCES and c.name not in ROS_INTERNAL_PARAMETERS),
+                    key=lambda c: START_SOURCES.index(c.source)):
+        if (c.node.rstrip("/"), c.name) not in seen:
+            seen.add((c.node.rstrip("/"), c.name))
+            starting.append(c)
+    starting.sort(key=lambda c: c.time_ns)
     sets = [c for c in timeline if c.source == "parameter_events:changed"]
     effects = [c for c in timeline if c.source == "loop_events"]
     used: set[int] = set()

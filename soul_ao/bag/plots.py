@@ -191,7 +191,7 @@ def plot_strehl(s: BagSummary, path: str | os.PathLike[str], *, info: RunInfo | 
     fig, ax = plt.subplots(figsize=(7.5, 5), dpi=100)
     skip = max(int(s.delay_frames) - int(s.frames[0]), 0)
     ax.plot(s.frames[skip:], s.strehl[skip:], lw=0.7, label=f"SR per frame ({s.strehl_source})")
-    ax.axhline(float(s.long_exposure_strehl or 0.0), color="k", ls="--", label=f"long exposure {s.long_exposure_strehl:.3f}")
+    ax.axhline(float(s.long_exposure_strehl or 0.0), color="k", ls="--", label=f"mean per-frame SR {s.long_exposure_strehl:.3f}")
     note = f"frames < {s.delay_frames} (flat mirror, before the first correction) not drawn" if skip else ""
     settle = skip + 20 * max(int(s.delay_frames), 1)                  # the loop closing: a transient
     if s.strehl.size > 2 * settle:

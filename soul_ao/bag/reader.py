@@ -51,8 +51,10 @@ class FrameSeries:
         data: float32 array (n_frames, ...) in the message's layout shape.
         log_time_ns: receive time of each kept message (int64 ns).
         labels: the layout's dim labels after the frame dim (e.g. ``('modes',)``).
-        missing_frames: frames absent between the first and last frame.
+        missing_frames: frames absent between the first and last frame, in steps of ``every``.
         duplicate_frames: frames received more than once (the first copy is kept).
+        every: frames between two published frames (a decimated image: ``telemetry.image_every_frames``),
+            the greatest common divisor of the distances between the frames recorded.
     """
 
     topic: str
@@ -62,6 +64,7 @@ class FrameSeries:
     labels: tuple[str, ...]
     missing_frames: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
     duplicate_frames: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    every: int = 1
 
     def __len__(self) -> int:
         return int(self.frames.size)
@@ -217,7 +220,8 @@ def read_arrays(path: str | os.PathLike[str], topic: str) -> FrameSeries:
     duplicates = np.unique(sorted_frames[~keep])
     idx = order[keep]
     uniq = frame_arr[idx]
-    full = np.arange(uniq[0], uniq[-1] + 1, dtype=np.int64)
+    every = int(np.gcd.reduce(np.diff(uniq))) if uniq.size > 1 else 1    # a decimated topic: every N-th frame
+    full = np.arange(uniq[0], uniq[-1] + 1, every, dtype=np.int64)
     missing = np.setdiff1d(full, uniq, assume_unique=True)
     data = np.stack([arrays[i] for i in idx]).astype(np.float32, copy=False)
     return FrameSeries(
@@ -228,4 +232,5 @@ def read_arrays(path: str | os.PathLike[str], topic: str) -> FrameSeries:
         labels=labels,
         missing_frames=missing,
         duplicate_frames=duplicates,
+        every=every,
     )

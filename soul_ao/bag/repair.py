@@ -37,6 +37,7 @@ from mcap.data_stream import ReadDataStream
 from mcap.opcode import Opcode
 from mcap.records import Channel, Chunk, Header, Message, MessageIndex, Metadata, Schema
 
+from soul_ao.bag.run_info import CHECKPOINT_RECORD
 from soul_ao.bag.writer import (
     DEFAULT_CHUNK_SIZE,
     PROFILE,
@@ -543,6 +544,8 @@ class _Repair:
         self.default_distro = ros_distro
         self.topics: dict[str, _TopicState] = {}
         self.rosbag2_records: list[dict[str, str]] = []
+        #: the recorder's checkpoints (custom_data so far, soul_ao.bag.run_info), in file order
+        self.checkpoints: list[dict[str, str]] = []
         self.outputs: list[_Output] = []
         self.file_rows: list[tuple[str, int, int, int]] = []
         self.report = RepairReport(path=bag)
@@ -551,10 +554,10 @@ class _Repair:
     def snapshot(self) -> tuple:
         """What :meth:`restore` needs to undo the next :meth:`run_file`."""
         topics = {name: (t.count, len(t.frames), t.last_frame) for name, t in self.topics.items()}
-        return topics, len(self.rosbag2_records), len(self.file_rows), list(self._open_losses)
+        return topics, len(self.rosbag2_records), len(self.file_rows), list(self._open_losses), len(self.checkpoints)
 
     def restore(self, saved: tuple) -> None:
-        topics, n_records, n_rows, open_losses = saved
+        topics, n_records, n_rows, open_losses, n_checkpoints = saved
         for name in list(self.topics):
             if name not in topics:
                 del self.topics[name]
@@ -563,6 +566,7 @@ class _Repair:
             t.count, n_frames, t.last_frame = topics[name]
             del t.frames[n_frames:]
         del self.rosbag2_records[n_records:]
+        del self.checkpoints[n_checkpoints:]
         del self.file_rows[n_rows:]
         self._open_losses = open_losses
 
@@ -579,6 +583,8 @@ class _Repair:
                     self._lost(record)
                     continue
                 if isinstance(record, Metadata):
+                    if record.name == CHECKPOINT_RECORD:
+                        self.checkpoints.append(dict(record.metadata))
                     if record.name == ROSBAG2_RECORD:
                         self.rosbag2_records.append(dict(record.metadata))
                     elif output is not None or rewrite:
@@ -729,7 +735,8 @@ class _Repair:
                 block.frames[topic] = [(int(a), int(b)) for a, b in zip(firsts, lasts)]
 
     def _kept_custom_data(self) -> tuple[dict[str, str] | None, str]:
-        """custom_data and ros_distro to keep: metadata.yaml's when readable, else the last rosbag2 record's."""
+        """custom_data and ros_distro to keep: metadata.yaml's when readable, else the last rosbag2 record's,
+        else the recorder's last checkpoint (:data:`soul_ao.bag.run_info.CHECKPOINT_RECORD`)."""
         sources: list[dict[str, Any]] = []
         try:
             old = yaml.safe_load((self.bag / "metadata.yaml").read_text(encoding="utf-8"))
@@ -748,6 +755,8 @@ class _Repair:
                     info = dict(info, ros_distro=record["ROS_DISTRO"])
                 sources.append(info)
         custom = next((s["custom_data"] for s in sources if isinstance(s.get("custom_data"), dict)), None)
+        if custom is None and self.checkpoints:     # a killed recorder's: its last checkpoint
+            custom = self.checkpoints[-1]
         distro = next((s["ros_distro"] for s in sources if isinstance(s.get("ros_distro"), str) and s["ros_distro"]),
                       self.default_distro)
         return ({str(k): str(v) for k, v in custom.items()} if custom else None), distro

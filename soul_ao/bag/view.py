@@ -84,10 +84,17 @@ def default_output(bag: str | os.PathLike[str]) -> Path:
     return path.with_name(f"{stem}_view.mcap")
 
 
-def recorded_configuration(timeline: Sequence[Any]) -> tuple[Any, str]:
-    """The run's configuration (the controller's recorded ``config_file`` and ``overrides``), and whence."""
+def recorded_configuration(timeline: Sequence[Any], bag: str | os.PathLike[str] | None = None,
+                           config_path: str | None = None, overrides: Sequence[str] = ()) -> tuple[Any, str]:
+    """The run's configuration, and whence: the bag's run record with ``config_path``/``overrides``
+    (``--config``/``--set``) over it; for an older bag, the controller's recorded ``config_file`` and
+    ``overrides`` (or ``--config``/``--set`` when given)."""
+    from soul_ao.bag.run_info import analysis_config, read_run
     from soul_ao.config import load_config
 
+    if bag is not None and (read_run(bag) is not None or config_path or overrides):
+        ac = analysis_config(bag, config_path, overrides)
+        return ac.config, ac.note
     recorded = {c.name: c.value for c in timeline if c.source == "parameter_events:new"
                 and c.node.rstrip("/").endswith("controller") and c.name in ("config_file", "overrides")}
     if not recorded:
@@ -199,7 +206,8 @@ def _json_messages(bag: Path, topic: str, order: int, export: ViewExport) -> Ite
 
 def export_view(bag: str | os.PathLike[str], output: str | os.PathLike[str] | None = None, *,
                 rate_hz: float | None = None, namespace: str = "/soul", topics: Sequence[str] | None = None,
-                histogram_bins: int | None = None) -> ViewExport:
+                histogram_bins: int | None = None, config_path: str | None = None,
+                overrides: Sequence[str] = ()) -> ViewExport:
     """Write the live view's channels of bag ``bag`` into the MCAP file ``output`` (see the module docstring).
 
     The file is written beside as ``<output>.partial`` and renamed at the end, so a failure leaves no
@@ -227,7 +235,7 @@ def export_view(bag: str | os.PathLike[str], output: str | os.PathLike[str] | No
     if bag.is_dir() and out_path.resolve().parent == bag.resolve():
         raise BagError(f"bag view: the output {out_path} would be inside bag {bag}: write it elsewhere (-o)")
     timeline = read_parameter_timeline(bag)
-    config, source = recorded_configuration(timeline)
+    config, source = recorded_configuration(timeline, bag, config_path, overrides)
     export = ViewExport(path=out_path, frame_rate_hz=float(config.loop.frame_rate_hz), rate_hz=rate_hz,
                         force_limit_n=float(config.asm.force_limit_n), config_source=source)
     limit = _ForceLimit(timeline, config.asm.force_limit_n)

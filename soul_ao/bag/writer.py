@@ -272,6 +272,8 @@ class BagWriter:
         self.chunk_size = int(chunk_size)
         self.ros_distro = ros_distro
         self.custom_data = dict(custom_data or {})
+        #: MCAP metadata records (name -> key/values) written at the end of every file, after ``rosbag2``.
+        self.metadata_records: dict[str, dict[str, str]] = {}
         self.msg_dir = msg_dir
         self._topics: dict[str, _TopicState] = {}
         self._files: list[_FileRecord] = []
@@ -392,6 +394,20 @@ class BagWriter:
         f.start_ns = log_time_ns if f.start_ns is None else min(f.start_ns, log_time_ns)
         f.end_ns = log_time_ns if f.end_ns is None else max(f.end_ns, log_time_ns)
 
+    def write_metadata(self, name: str, data: Mapping[str, str]) -> None:
+        """Write an MCAP metadata record into the current file now (a checkpoint a killed writer leaves).
+
+        Raises:
+            BagError: closed writer, or the file cannot be written.
+        """
+        self._check_open()
+        f = self._file
+        assert f is not None
+        try:
+            f.writer.writer.add_metadata(name, {str(k): str(v) for k, v in data.items()})
+        except OSError as err:
+            raise BagError(f"cannot write to {f.path}: {err.strerror or err}; metadata record {name} lost") from err
+
     def close(self) -> None:
         """Finish the current file (summary, footer) and write ``metadata.yaml``. Idempotent."""
         if self._closed:
@@ -463,7 +479,7 @@ class BagWriter:
         )
         self._files.append(record)
         try:
-            f.writer.finish([rosbag2_record(self.metadata(), self.ros_distro)])
+            f.writer.finish([rosbag2_record(self.metadata(), self.ros_distro), *self.metadata_records.items()])
         except OSError as err:
             raise BagError(f"cannot finish bag file {f.path}: {err.strerror or err}") from err
         finally:

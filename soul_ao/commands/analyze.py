@@ -56,11 +56,22 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 BAND_NM = {"H": 1650.0, "J": 1250.0, "FeII": 1644.0}
 
 
+def bag_config(path: str, args: argparse.Namespace):
+    """The :class:`~soul_ao.bag.run_info.AnalysisConfig` of the bag: the run's recorded configuration with
+    ``--config``/``--set`` over it; for a bag that records none, the configuration given (as before)."""
+    from soul_ao.bag.run_info import analysis_config
+
+    return analysis_config(path, args.config, args.overrides, fallback=config_from_args(args),
+                           fallback_note="the configuration given to this command (--config/--set, else the built-in "
+                                         "one): the bag does not record the run's (recorded by an older soul_ao)")
+
+
 def summarize(path: str, args: argparse.Namespace):
-    """(summary, config) of the bag at ``path`` with the options of ``args``."""
+    """(summary, analysis configuration) of the bag at ``path`` with the options of ``args``."""
     from soul_ao.bag.analysis import TopicNames, summarize_bag
 
-    config = config_from_args(args)
+    ac = bag_config(path, args)
+    config = ac.config
     ns = args.namespace.rstrip("/")
     topics = TopicNames(
         residual_modes=f"{ns}/{args.residual_topic}",
@@ -75,7 +86,7 @@ def summarize(path: str, args: argparse.Namespace):
     summary = summarize_bag(path, frame_rate_hz=rate, delay_frames=delay, topics=topics, wavelength_nm=wavelength,
                             nperseg=args.nperseg, first_frame=args.first_frame, last_frame=args.last_frame,
                             longest_run=True)
-    return summary, config
+    return summary, ac
 
 
 def config_gains(config, profile: str | None, n: int) -> tuple[np.ndarray, np.ndarray]:
@@ -96,10 +107,11 @@ def print_analysis(path: str, args: argparse.Namespace) -> int:
     from soul_ao.bag.analysis import median_frequency_hz, rejection_crossover_hz, theoretical_group_rtf2
     from soul_ao.bag.events import controller_state, read_parameter_timeline
 
-    s, config = summarize(path, args)
+    s, ac = summarize(path, args)
+    config = ac.config
     n_modes = s.residual_variance_nm2.size
     timeline = read_parameter_timeline(path)
-    info, where = run_info(path, s, config, timeline, args)
+    info, where = run_info(path, s, ac, timeline, args)
     print(f"bag {path}: frames {s.frames[0]}..{s.frames[-1]} ({s.frames.size} used), frame rate {s.frame_rate_hz:g} Hz, "
           f"delay {s.delay_frames} frames, {n_modes} modes")
     print(f"run: {info.describe()} ({where})")
@@ -152,7 +164,12 @@ def print_analysis(path: str, args: argparse.Namespace) -> int:
     if s.strehl is not None:
         bins = np.array_split(s.strehl, min(10, s.strehl.size))
         print(f"\nSR ({s.strehl_source}) over time, {len(bins)} equal parts: " + " ".join(f"{b.mean():.4f}" for b in bins))
-        print(f"long-exposure SR: {s.long_exposure_strehl:.4f}")
+        print(f"mean per-frame SR (Marechal, exp(-(2 pi rms / wavelength)^2) of each frame's residual, "
+              f"{strehl_words(s, config)}, averaged over frames): {s.long_exposure_strehl:.4f}")
+    psf = run_psf(path, s, config, args, info)
+    if psf is not None:
+        print(f"long-exposure SR (peak of the mean PSF of the recorded residual OPD maps, {psf.n_frames} frames, "
+              f"{psf.wavelength_nm:g} nm): {psf.strehl:.4f}")
     # -- forces
     if s.forces is not None:
         counts, edges = np.histogram(s.forces.ravel(), bins=10)
@@ -177,7 +194,7 @@ def print_analysis(path: str, args: argparse.Namespace) -> int:
         out = Path(args.plots)
         if len(getattr(args, "bags", None) or []) > 1:
             out = out / Path(path).name
-        write_plots(s, theory, out, info, config, path=path, log_counts=args.log_counts, args=args)
+        write_plots(s, theory, out, info, config, path=path, log_counts=args.log_counts, args=args, psf=psf)
     return 0
 
 
@@ -208,11 +225,15 @@ def print_parameters(timeline) -> None:
 
 
 def _recorded_start(timeline, node_suffix: str, name: str, kinds=(str,)):
-    """The value a node declared for ``name`` at start-up (recorded in /parameter_events), else None."""
-    for c in timeline:
-        if c.source == "parameter_events:new" and c.name == name and c.node.rstrip("/").endswith(node_suffix) \
-                and isinstance(c.value, kinds) and not isinstance(c.value, bool):
-            return c.value
+    """The value a node had for ``name`` at the start (asked by the recorder, else its declaration on
+    /parameter_events), else None."""
+    from soul_ao.bag.events import START_SOURCES
+
+    for source in START_SOURCES:
+        for c in timeline:
+            if c.source == source and c.name == name and c.node.rstrip("/").endswith(node_suffix) \
+                    and isinstance(c.value, kinds) and not isinstance(c.value, bool):
+                return c.value
     return None
 
 
@@ -231,26 +252,51 @@ def check_rate(path: str, frame_rate_hz: float) -> str | None:
     return text
 
 
-def run_info(path: str, s, config, timeline, args: argparse.Namespace):
+#: Option of analyze -> (what it sets, in words) for the note on what overrides the bag.
+_COMMAND_OVERRIDES = (("frame_rate", "--frame-rate", "rate"), ("delay", "--delay", "delay"),
+                      ("profile", "--profile", "profile"), ("wavelength", "--wavelength", "wavelength"))
+
+
+def run_info(path: str, s, ac, timeline, args: argparse.Namespace):
     """(RunInfo of the run, where its values came from, in words).
 
-    The bag records the nodes' live parameters when the recorder saw them declared (profile,
-    magnitude, force limit); the rest (seeing, band) comes from the configuration given to analyze.
+    ``ac``: the :class:`~soul_ao.bag.run_info.AnalysisConfig` (:func:`bag_config`). A bag with a run
+    record gives rate, delay, band, seeing, magnitude, profile and force limit (the nodes' starting
+    parameters over its configuration), unless ``--config``/``--set`` or an option of the command
+    overrides them; an older bag gives profile, magnitude and force limit where the recorder saw the
+    nodes declare them, the rest from the configuration given to the command.
     """
     from soul_ao.bag.plots import RunInfo
 
-    profile = _recorded_start(timeline, "controller", "profile")
-    magnitude = _recorded_start(timeline, "wfs_camera", "magnitude_r", (int, float))
-    limit = _recorded_start(timeline, "asm", "force_limit_n", (int, float))
-    changed = sorted({c.name for c in timeline if c.source != "parameter_events:new"} & {"profile", "magnitude_r"})
+    config = ac.config
+    mine = ac.overridden
+
+    def start(node: str, name: str, key: str, kinds=(str,)):
+        return None if key in mine else _recorded_start(timeline, node, name, kinds)
+
+    profile = start("controller", "profile", "controller.profile")
+    magnitude = start("wfs_camera", "magnitude_r", "guide_star.magnitude_r", (int, float))
+    limit = start("asm", "force_limit_n", "asm.force_limit_n", (int, float))
+    seeing = start("turbulence_source", "seeing_arcsec", "atmosphere.seeing_arcsec", (int, float))
+    given_profile = args.__dict__.get("profile")
+    changed = sorted({c.name for c in timeline if c.source.startswith(("parameter_events:changed", "loop_events"))}
+                     & {"profile", "magnitude_r"})
     band = config.science.band
-    info = RunInfo(name=Path(path).name, profile=(profile or config.controller.profile)
+    info = RunInfo(name=Path(path).name, profile=(given_profile or profile or config.controller.profile)
                    + (" (changed during the run)" if "profile" in changed else ""),
-                   band=band, frame_rate_hz=s.frame_rate_hz, seeing_arcsec=config.atmosphere.seeing_arcsec,
+                   band=band, frame_rate_hz=s.frame_rate_hz,
+                   seeing_arcsec=float(seeing if seeing is not None else config.atmosphere.seeing_arcsec),
                    magnitude_r=float(magnitude if magnitude is not None else config.guide_star.magnitude_r),
                    frames=(int(s.frames[0]), int(s.frames[-1])),
                    force_limit_n=float(limit if limit is not None else config.asm.force_limit_n),
                    wavelength_nm=args.wavelength or BAND_NM.get(band, 1650.0))
+    options = [f"{flag} {getattr(args, key)}" for key, flag, _ in _COMMAND_OVERRIDES
+               if getattr(args, key, None) is not None]
+    if ac.run is not None:
+        where = f"rate, delay, band, seeing, magnitude, profile, force limit from the bag (configuration: {ac.note})"
+        if options:
+            where += f"; {', '.join(options)} given: they override the bag's"
+        return info, where
     from_bag = [n for n, v in (("profile", profile), ("magnitude", magnitude), ("force limit", limit)) if v is not None]
     from_config = [n for n, v in (("profile", profile), ("magnitude", magnitude), ("force limit", limit)) if v is None]
     where = (f"{', '.join(from_bag)} from the bag; " if from_bag else "") + \
@@ -259,8 +305,15 @@ def run_info(path: str, s, config, timeline, args: argparse.Namespace):
     return info, where
 
 
+def strehl_words(s, config) -> str:
+    """Where the per-frame SR comes from, in words."""
+    if s.strehl_source == "topic":
+        return f"the recorded strehl topic, at the run's band {config.science.band}"
+    return f"from the residual modes at {s.strehl_source.split('@')[-1]}"
+
+
 def write_plots(s, theory, out: Path, info=None, config=None, *, path: str | None = None, log_counts: bool = False,
-                args: argparse.Namespace | None = None) -> None:
+                args: argparse.Namespace | None = None, psf=None) -> None:
     from soul_ao.bag import plots
     from soul_ao.errors import BagError
 
@@ -279,10 +332,10 @@ def write_plots(s, theory, out: Path, info=None, config=None, *, path: str | Non
     if s.forces is not None:
         written.append(plots.plot_forces(s, out / "force_histogram.png", log_counts=log_counts, force_limit_n=limit,
                                          info=info))
-    if path is not None and config is not None and args is not None:
+    if psf is None and path is not None and config is not None and args is not None:
         psf = run_psf(path, s, config, args, info)
-        if psf is not None:
-            written.append(plots.plot_psfs({label: psf}, out / "psf.png", infos=[info]))
+    if psf is not None:
+        written.append(plots.plot_psfs({label: psf}, out / "psf.png", infos=[info]))
     print("\nplots: " + ", ".join(str(p) for p in written))
 
 

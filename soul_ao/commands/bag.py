@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import sys
 
+from soul_ao.commands.common import add_config_arguments
 from soul_ao.errors import BagError
 
 HELP = ("bag tools: 'info BAG' (topics, counts, frame gaps, damage), "
@@ -36,6 +37,25 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     view.add_argument("--topics", type=lambda s: [t for t in s.split(",") if t],
                       help="topics to show, comma-separated (default the live view's)")
     view.add_argument("--histogram-bins", type=int, help="bins of the force histogram (default the live view's, 41)")
+    add_config_arguments(view)
+
+
+def print_run(bag: str) -> None:
+    """The run the bag holds (its run record, :mod:`soul_ao.bag.run_info`), or that it records none."""
+    from soul_ao.bag.run_info import read_run
+
+    try:
+        run = read_run(bag)
+    except BagError as err:
+        print(f"run: unreadable ({err})")
+        return
+    if run is None:
+        print("run: not recorded (a bag of an older soul_ao): analyze, compare, optimize and bag view take the "
+              "configuration given to them (--config/--set)")
+        return
+    print("run:")
+    for line in run.describe():
+        print(f"  {line}")
 
 
 def main(args: argparse.Namespace) -> int:
@@ -45,7 +65,8 @@ def main(args: argparse.Namespace) -> int:
         from soul_ao.bag.view import export_view
 
         export = export_view(args.bag, args.output, rate_hz=args.rate_hz, namespace=args.namespace,
-                             topics=args.topics, histogram_bins=args.histogram_bins)
+                             topics=args.topics, histogram_bins=args.histogram_bins, config_path=args.config,
+                             overrides=args.overrides)
         print("\n".join(export.describe()))
         print("  in Foxglove: Open local file(s) > this file, then Layouts > Import from file > "
               "config/foxglove_layout.json")
@@ -76,11 +97,13 @@ def main(args: argparse.Namespace) -> int:
             if not args.no_frames and not check.damaged and t.type_name == FLOAT32_MULTI_ARRAY and t.message_count:
                 try:
                     s = read_arrays(args.bag, name)
-                    line += (f"  frames {s.frames[0]}..{s.frames[-1]}, missing {s.missing_frames.size}, "
-                             f"repeated {s.duplicate_frames.size}")
+                    line += (f"  frames {s.frames[0]}..{s.frames[-1]}"
+                             + (f" every {s.every}" if s.every > 1 else "")
+                             + f", missing {s.missing_frames.size}, repeated {s.duplicate_frames.size}")
                 except BagError as err:  # not the frame convention: say so, keep listing
                     line += f"  (no frame index: {err})"
             print(line)
+    print_run(args.bag)
     if check.damaged:
         print("damaged:")
         for line in check.describe_damage():

@@ -41,8 +41,8 @@ def main(args: argparse.Namespace) -> int:
     from soul_ao.errors import BagError
 
     la, lb = args.labels
-    a, config = summarize(args.bag_a, args)
-    b, _ = summarize(args.bag_b, args)
+    a, ac_a = summarize(args.bag_a, args)
+    b, ac_b = summarize(args.bag_b, args)
     common = common_frame_range(a, b)
     if common is None:
         raise BagError(f"{args.bag_a} (frames {a.frames[0]}..{a.frames[-1]}) and {args.bag_b} (frames "
@@ -53,12 +53,12 @@ def main(args: argparse.Namespace) -> int:
               "the same turbulence is corrected in both (with one seed)")
         sub = _restricted(args, *common)
         if (a.frames[0], a.frames[-1]) != common:
-            a, _ = summarize(args.bag_a, sub)
+            a, ac_a = summarize(args.bag_a, sub)
         if (b.frames[0], b.frames[-1]) != common:
-            b, _ = summarize(args.bag_b, sub)
+            b, ac_b = summarize(args.bag_b, sub)
     c = compare(a, b)
-    info_a, where_a = run_info(args.bag_a, a, config, read_parameter_timeline(args.bag_a), args)
-    info_b, where_b = run_info(args.bag_b, b, config, read_parameter_timeline(args.bag_b), args)
+    info_a, where_a = run_info(args.bag_a, a, ac_a, read_parameter_timeline(args.bag_a), args)
+    info_b, where_b = run_info(args.bag_b, b, ac_b, read_parameter_timeline(args.bag_b), args)
     print(f"{la}: {args.bag_a} ({a.frames.size} frames, {a.frames[0]}..{a.frames[-1]}): {info_a.describe()}\n"
           f"    ({where_a})")
     print(f"{lb}: {args.bag_b} ({b.frames.size} frames, {b.frames[0]}..{b.frames[-1]}): {info_b.describe()}\n"
@@ -85,7 +85,7 @@ def main(args: argparse.Namespace) -> int:
             raise BagError(f"cannot create plot directory {out}: {err.strerror or err}") from err
         infos = {la: info_a, lb: info_b}
         written = [plots.plot_modal_rms({la: a, lb: b}, out / "fig5_6_modal.png", infos=infos)]
-        psf_a, psf_b = run_psf(args.bag_a, a, config, args, info_a), run_psf(args.bag_b, b, config, args, info_b)
+        psf_a, psf_b = run_psf(args.bag_a, a, ac_a.config, args, info_a), run_psf(args.bag_b, b, ac_b.config, args, info_b)
         if psf_a is not None and psf_b is not None:
             written.append(plots.plot_psfs({la: psf_a, lb: psf_b}, out / "fig5_6_psf.png", infos=[info_a, info_b]))
         if a.forces is not None and b.forces is not None:

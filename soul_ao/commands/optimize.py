@@ -84,11 +84,16 @@ def _aligned(path: str, topics: dict[str, str], first: int | None, last: int | N
 
 
 def run_configuration(args: argparse.Namespace, timeline: list) -> tuple[object, str]:
-    """The run's configuration and where it came from: ``--config``/``--set`` when given, else the
-    ``config_file`` and ``overrides`` the controller node declared (recorded on ``/parameter_events``),
-    else the built-in one."""
+    """The run's configuration and where it came from: the bag's run record with ``--config``/``--set``
+    over it (:func:`soul_ao.bag.run_info.analysis_config`); for an older bag, ``--config``/``--set``
+    when given, else the ``config_file`` and ``overrides`` the controller node declared (recorded on
+    ``/parameter_events``), else the built-in one."""
+    from soul_ao.bag.run_info import read_run, analysis_config
     from soul_ao.config import load_config
 
+    if read_run(args.bag) is not None:
+        ac = analysis_config(args.bag, args.config, args.overrides)
+        return ac.config, ac.note
     if args.config or args.overrides:
         return config_from_args(args), "given (--config/--set)"
     recorded = {c.name: c.value for c in timeline if c.source == "parameter_events:new"

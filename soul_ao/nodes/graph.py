@@ -166,6 +166,9 @@ class LoopGraph:
         if self.overrides:                     # an empty YAML list has no type for rcl: leave it out
             common["overrides"] = self.overrides
         data: dict[str, Any] = {"/**": {"ros__parameters": common}}
+        if any(n.name == "recorder" for n in self.nodes):      # the recorder writes it into the bag's run record
+            processes = [n.name for n in self.nodes if n.name in LOOP_NODES or n.hosted]
+            self.parameters.setdefault("recorder", {}).setdefault("run_composition", ", ".join(processes))
         for name, parameters in self.parameters.items():
             if parameters:
                 data[f"{self.namespace}/{name}"] = {"ros__parameters": parameters}

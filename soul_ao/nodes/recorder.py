@@ -247,6 +247,8 @@ class Recorder:
         self._wait_set: Any = None
         self._stop = False
         self.error: BaseException | None = None
+        #: the run record and its checkpoints (:mod:`soul_ao.nodes.recorder_run`), None: not written
+        self.run: Any = None
 
     # -- discovery -------------------------------------------------------------------------------
     def wanted(self, topic: str) -> bool:
@@ -391,6 +393,8 @@ class Recorder:
                 topic, sub = by_pointer[pointer]
                 self._take(topic, sub, taken)
             self._write(taken)
+            if self.run is not None:
+                self.run.tick(self.writer)
             for pointer in ws.get_ready_entities("service"):
                 self._serve(services[pointer])
             rest = TAKE_PERIOD_S - (time.monotonic() - round_start)
@@ -412,6 +416,8 @@ class Recorder:
         """Finish the bag (metadata.yaml with the report in custom_data); return the report rows."""
         rows = self.report_rows()
         self.writer.custom_data[REPORT_KEY] = yaml.safe_dump(rows, sort_keys=False)
+        if self.run is not None:
+            self.run.finish(self.writer)
         self.writer.close()
         return rows
 
@@ -506,6 +512,8 @@ def main(args: Sequence[str] | None = None) -> int:
     try:
         node = Node("recorder", parameter_overrides=overrides)
         recorder = Recorder(options_from_node(node), node)
+        from soul_ao.nodes.recorder_run import RunCapture
+        recorder.run = RunCapture(node, recorder.report_rows, REPORT_KEY)
         signal.signal(signal.SIGINT, recorder.stop)
         signal.signal(signal.SIGTERM, recorder.stop)
         try:

@@ -1,0 +1,120 @@
+"""What the recorder writes of the run besides the messages: the run record and its checkpoints.
+
+The recorder runs in the graph with the loop nodes' common parameters (``config_file``,
+``overrides``, ``pacing``, ``max_frames``: the graph's parameter file gives them to every node) and
+``run_composition`` (which loop nodes share a process, from :class:`~soul_ao.nodes.graph.LoopGraph`).
+The configuration recorded is the one the loop nodes declare (asked through their parameter
+services, :class:`~soul_ao.nodes.parameter_snapshot.ParameterSnapshot`: the controller's first), else
+the recorder's own parameters (a recorder started alone, before the nodes answer).
+
+Every :data:`CHECKPOINT_PERIOD_S` the run record and the per-topic report so far are written as an
+MCAP metadata record (:data:`~soul_ao.bag.run_info.CHECKPOINT_RECORD`), at once on disk: a recording
+killed by SIGKILL keeps them up to its last checkpoint, and ``soul-ao bag repair`` restores them.
+At close they go into ``metadata.yaml`` ``custom_data`` and a final ``soul_ao.run`` record.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any, Callable
+
+import yaml
+
+from soul_ao.bag.run_info import RUN_KEY, build_run_record, checkpoint_record, dump_run
+from soul_ao.errors import SoulAOError
+
+#: Seconds between two checkpoints.
+CHECKPOINT_PERIOD_S = 2.0
+#: The common parameters whose values make the run's configuration, in the order the record gives them.
+COMMON_PARAMETERS = ("config_file", "overrides", "pacing", "max_frames")
+#: Loop nodes asked for the configuration, in this order (the controller holds the profile).
+CONFIG_NODES = ("controller", "turbulence_source", "wfs_camera", "asm")
+
+
+def declare_run_parameters(node: Any) -> dict[str, Any]:
+    """Declare the common parameters and ``run_composition`` on the recorder node (read-only); their values."""
+    from rcl_interfaces.msg import ParameterDescriptor
+    from rclpy.parameter import Parameter
+
+    ro = ParameterDescriptor(read_only=True)
+    values: dict[str, Any] = {}
+    for name, default in (("config_file", ""), ("pacing", "lockstep"), ("max_frames", 0), ("run_composition", "")):
+        values[name] = node.declare_parameter(name, default, ro).value
+    node.declare_parameter("overrides", Parameter.Type.STRING_ARRAY, ro)  # by type: an empty list has none
+    got = node.get_parameter_or("overrides", None)
+    values["overrides"] = [str(o) for o in ((got.value if got else None) or []) if o]
+    return values
+
+
+class RunCapture:
+    """The run record of a recording, built from the nodes' answers, and its checkpoints.
+
+    Args:
+        node: the recorder's rclpy node (its context and namespace).
+        report: returns the recorder's report rows so far.
+        report_key: custom_data key of the report.
+    """
+
+    def __init__(self, node: Any, report: Callable[[], list[dict[str, Any]]], report_key: str) -> None:
+        from soul_ao.nodes.parameter_snapshot import ParameterSnapshot
+
+        self.log = node.get_logger()
+        self.own = declare_run_parameters(node)
+        self.report, self.report_key = report, report_key
+        self.snapshot = ParameterSnapshot(node.context, node.get_namespace(), exclude=[node.get_fully_qualified_name()])
+        self._version = -1
+        self._run_yaml: str | None = None
+        self._next_checkpoint = 0.0
+        self.checkpoints = 0
+
+    def run_yaml(self) -> str | None:
+        """The run record as YAML (rebuilt when a node answered since), or None if it cannot be built."""
+        version, parameters, times = self.snapshot.snapshot()
+        if version == self._version:
+            return self._run_yaml
+        self._version = version
+        common, source = dict(self.own), "the recorder's parameters (no loop node answered yet)"
+        for name in CONFIG_NODES:
+            declared = next((v for node, v in parameters.items() if node.rstrip("/").endswith("/" + name)), None)
+            if declared is not None and "config_file" in declared:
+                common = {k: declared.get(k, common[k]) for k in COMMON_PARAMETERS}
+                source = f"node {name}'s parameters"
+                break
+        try:
+            record = build_run_record(config_file=str(common["config_file"] or ""),
+                                      overrides=[str(o) for o in common.get("overrides") or []],
+                                      pacing=str(common["pacing"]), max_frames=int(common["max_frames"] or 0),
+                                      composition=str(self.own["run_composition"]), parameters=parameters,
+                                      parameters_time_ns=times, configuration_source=source)
+        except SoulAOError as err:
+            self.log.warning(f"no run record in the bag: the run's configuration does not load here ({err})")
+            self._run_yaml = None
+            return None
+        self._run_yaml = dump_run(record)
+        return self._run_yaml
+
+    def custom_data(self) -> dict[str, str]:
+        """custom_data of the bag: the run record and the report so far."""
+        out = {self.report_key: yaml.safe_dump(self.report(), sort_keys=False)}
+        text = self.run_yaml()
+        if text is not None:
+            out[RUN_KEY] = text
+        return out
+
+    def tick(self, writer: Any) -> None:
+        """Write a checkpoint if one is due, or a node answered since the last (called from the take loop)."""
+        now = time.monotonic()
+        if now < self._next_checkpoint and self.snapshot.version == self._version:
+            return
+        self._next_checkpoint = now + CHECKPOINT_PERIOD_S
+        name, data = checkpoint_record(self.custom_data())
+        writer.write_metadata(name, data)
+        self.checkpoints += 1
+
+    def finish(self, writer: Any) -> None:
+        """Put the run record and report into the bag being closed (custom_data, final ``soul_ao.run`` record)."""
+        self.snapshot.close()
+        custom = self.custom_data()
+        writer.custom_data.update(custom)
+        if RUN_KEY in custom:
+            writer.metadata_records[RUN_KEY] = {"run": custom[RUN_KEY]}
