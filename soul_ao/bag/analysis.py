@@ -179,6 +179,9 @@ class BagSummary:
         strehl_source: 'topic' or 'marechal@<lambda> nm'.
         long_exposure_strehl: mean SR.
         gaps: per topic, missing frames found.
+        uncontrolled_modes: modes of the residual topic beyond those the commands hold (the emulator's
+            true ``residual_modes`` covers every mode, the controller commands ``n_controlled``): left
+            out of the figures, their residual variance (nm^2, summed) in ``uncontrolled_variance_nm2``.
     """
 
     frame_rate_hz: float
@@ -198,6 +201,8 @@ class BagSummary:
     strehl_source: str = ""
     long_exposure_strehl: float | None = None
     gaps: dict[str, np.ndarray] = field(default_factory=dict)
+    uncontrolled_modes: int = 0
+    uncontrolled_variance_nm2: float = 0.0
 
 
 def summarize_arrays(
@@ -340,8 +345,13 @@ def summarize_bag(
         if common.size < 2:
             raise BagError(f"bag {path}: no two consecutive frames common to {[s.topic for s in series.values()]}")
     commands = pick("commands")
+    residual = pick("residual")
+    extra = 0 if commands is None else residual.shape[1] - commands.shape[1]
+    if extra > 0:          # the true residual of every mode, commands of the controlled ones: analyse those
+        uncontrolled = residual[:, commands.shape[1]:]
+        residual = residual[:, :commands.shape[1]]
     summary = summarize_arrays(
-        residual_modes=pick("residual"),
+        residual_modes=residual,
         frame_rate_hz=frame_rate_hz,
         delay_frames=delay_frames,
         modal_commands=commands,
@@ -353,6 +363,9 @@ def summarize_bag(
         nperseg=nperseg,
     )
     summary.gaps = gaps
+    if extra > 0:
+        summary.uncontrolled_modes = int(extra)
+        summary.uncontrolled_variance_nm2 = float(modal_variance(uncontrolled.astype(np.float64)).sum())
     return summary
 
 

@@ -115,6 +115,11 @@ def print_analysis(path: str, args: argparse.Namespace) -> int:
     print(f"bag {path}: frames {s.frames[0]}..{s.frames[-1]} ({s.frames.size} used), frame rate {s.frame_rate_hz:g} Hz, "
           f"delay {s.delay_frames} frames, {n_modes} modes")
     print(f"run: {info.describe()} ({where})")
+    if s.uncontrolled_modes:
+        print(f"note: {args.residual_topic} has {n_modes + s.uncontrolled_modes} modes, modal_command {n_modes}: the "
+              f"figures are of the {n_modes} modes the controller commands; modes {n_modes + 1}-"
+              f"{n_modes + s.uncontrolled_modes} (not controlled) hold {s.uncontrolled_variance_nm2:.4g} nm^2 "
+              f"({np.sqrt(s.uncontrolled_variance_nm2):.4g} nm rms) more residual")
     check_rate(path, s.frame_rate_hz)
     # -- residual and POL per group
     print("\nmodal residual (variance in nm^2, rms in nm) per mode group:")

@@ -15,7 +15,7 @@ takes with ``soul-ao param set controller profile FILE``.
 from __future__ import annotations
 
 import argparse
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -24,6 +24,13 @@ from soul_ao.commands.common import add_config_arguments, config_from_args
 from soul_ao.errors import BagError, ParameterError
 
 HELP = "optimise per-mode gain and forgetting factor from a recorded bag; write a controller profile YAML"
+
+#: The start-up transient left out by default: the slowest controlled mode's closed-loop settling to
+#: 1e-3 of its start, ln(1000) / g_min frames (a leaky integrator's dominant pole is ~1 - g), plus the
+#: delay, and at least this many frames.
+TRANSIENT_MIN_FRAMES = 100
+#: Closed-loop frames the optimiser needs at least (two Welch segments of the shortest length).
+MIN_CLOSED_FRAMES = 256
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -36,8 +43,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--namespace", default="/soul", help="topic namespace (default /soul)")
     parser.add_argument("--frame-rate", type=float, help="loop frame rate [Hz] (default: configuration)")
     parser.add_argument("--delay", type=int, help="loop delay [frames] (default: configuration)")
-    parser.add_argument("--first-frame", type=int, help="use frames >= this one")
-    parser.add_argument("--last-frame", type=int, help="use frames <= this one")
+    parser.add_argument("--first-frame", type=int, help="use frames >= this one (default: after the start-up "
+                                                        "transient, the slowest mode's settling)")
+    parser.add_argument("--last-frame", type=int, help="use frames <= this one (default: the last frame the loop "
+                                                       "was closed)")
     parser.add_argument("--nperseg", type=int, default=1024,
                         help="Welch segment length [frames] (default 1024, shortened for short runs)")
     parser.add_argument("--aliasing-ratio", type=float,
@@ -65,6 +74,7 @@ class BagOptimization:
     predicted_recorded_nm2: np.ndarray | None
     measured_recorded_nm2: np.ndarray | None
     config_source: str = ""
+    notes: list[str] = field(default_factory=list)     #: frames left out, and why
 
 
 def _aligned(path: str, topics: dict[str, str], first: int | None, last: int | None) -> tuple[np.ndarray, dict]:
@@ -107,6 +117,56 @@ def run_configuration(args: argparse.Namespace, timeline: list) -> tuple[object,
                     f"overrides {' '.join(overrides) or 'none'})")
 
 
+def loop_opened(path: str, timeline: list) -> tuple[int, str] | None:
+    """(first frame, reason) at which the recorded loop was open: a ``loop_opened`` event (the safety,
+    the ASM's limits), the controller's ``loop_closed`` set false (frame it took effect, or 0 when it
+    started open); None if it stayed closed."""
+    from soul_ao.bag.events import START_SOURCES, read_loop_events
+
+    found: list[tuple[int, str]] = []
+    for e in read_loop_events(path):
+        if e.get("event") == "loop_opened" and e.get("frame") is not None:
+            found.append((int(e["frame"]), f"{e.get('node', '?')}: {e.get('reason', 'loop opened')}"))
+    for c in timeline:
+        if c.name == "loop_closed" and c.value is False and c.node.rstrip("/").endswith("controller"):
+            if c.source in START_SOURCES:
+                found.append((0, "the controller started with loop_closed false"))
+            elif c.frame is not None:
+                found.append((int(c.frame), "loop_closed set false"))
+    return min(found) if found else None
+
+
+def _frame_window(args: argparse.Namespace, timeline: list, gain: np.ndarray | None, delay: int,
+                  frames: tuple[int, int]) -> tuple[int | None, int | None, list[str]]:
+    """(first, last, notes): the frames to use, the closed-loop ones after the start-up transient unless
+    ``--first-frame``/``--last-frame`` say otherwise.
+
+    Raises:
+        BagError: the loop was open on frames asked for, or too few closed-loop frames are left.
+    """
+    first, last, notes = args.first_frame, args.last_frame, []
+    opened = loop_opened(args.bag, timeline)
+    if opened is not None:
+        at, why = opened
+        if last is not None and last >= at:
+            raise BagError(f"bag {args.bag}: the loop opened at frame {at} ({why}): frames from {at} on are open "
+                           f"loop, not what the optimiser models; give --last-frame {at - 1} or less")
+        last = at - 1
+        notes.append(f"warning: the loop opened at frame {at} ({why}): frames {at}.. left out (open loop)")
+    if first is None:
+        g = None if gain is None else gain[gain > 0]
+        settle = int(np.ceil(np.log(1000.0) / float(g.min()))) + delay if g is not None and g.size else 0
+        first = frames[0] + max(TRANSIENT_MIN_FRAMES, settle)
+        notes.append(f"start-up transient left out: frames {frames[0]}..{first - 1} (the slowest mode's settling, "
+                     f"ln(1000) / g_min + delay, at least {TRANSIENT_MIN_FRAMES} frames; --first-frame to choose)")
+    end = frames[1] if last is None else min(last, frames[1])
+    if end - first + 1 < MIN_CLOSED_FRAMES:
+        raise BagError(f"bag {args.bag}: too few closed-loop frames, {max(end - first + 1, 0)} ({first}..{end}), after the "
+                       f"start-up transient{' and before the loop opened' if opened else ''}; the optimiser needs "
+                       f"{MIN_CLOSED_FRAMES} at least")
+    return first, last, notes
+
+
 def optimize_bag(args: argparse.Namespace, config: object | None = None,
                  config_source: str = "given by the caller") -> BagOptimization:
     """Read the bag, estimate the disturbance, optimise, predict the recorded gains' residual.
@@ -135,7 +195,14 @@ def optimize_bag(args: argparse.Namespace, config: object | None = None,
                        f"commands); it has: {', '.join(sorted(info.topics)) or 'no topics'}")
     if f"{ns}/residual_modes" in info.topics:
         topics["residual"] = f"{ns}/residual_modes"
-    frames, arrays = _aligned(args.bag, topics, args.first_frame, args.last_frame)
+    try:                                           # the recorded gains: the transient's length
+        gd, fd = config_gains(config, None, config.controller.n_controlled)
+        recorded_gain = controller_state(timeline, gd, fd).gain
+    except (BagError, ParameterError, ValueError):
+        recorded_gain = None
+    span = _frame_span(args.bag, topics["measurement"])
+    first, last, notes = _frame_window(args, timeline, recorded_gain, delay, span)
+    frames, arrays = _aligned(args.bag, topics, first, last)
     meas, cmd, res = arrays["measurement"], arrays["commands"], arrays.get("residual")
     if meas.shape != cmd.shape:
         raise BagError(f"bag {args.bag}: modal_measurement has {meas.shape[1]} modes, modal_command {cmd.shape[1]}")
@@ -162,7 +229,17 @@ def optimize_bag(args: argparse.Namespace, config: object | None = None,
         source = f"not available ({err})"
     measured = None if res is None else np.mean(res[:, :n] ** 2, axis=0)
     return BagOptimization(args.bag, frames, rate, delay, estimate, optimized, g0, f0, source, predicted, measured,
-                           config_source)
+                           config_source, notes)
+
+
+def _frame_span(path: str, topic: str) -> tuple[int, int]:
+    """(first, last) frame recorded on ``topic``."""
+    from soul_ao.bag.reader import read_arrays
+
+    s = read_arrays(path, topic)
+    if not len(s):
+        raise BagError(f"bag {path}: no message on {topic}")
+    return int(s.frames[0]), int(s.frames[-1])
 
 
 def write_profile(path: Path, result: BagOptimization) -> None:
@@ -216,6 +293,8 @@ def format_report(r: BagOptimization) -> str:
     out(f"bag {r.path}: frames {int(r.frames[0])}..{int(r.frames[-1])} ({r.frames.size}), {r.frame_rate_hz:g} Hz, "
         f"delay {r.delay_frames} frames, {n} modes, PSD bins of {d.df_hz:.3g} Hz")
     out(f"configuration: {r.config_source}")
+    for note in r.notes:
+        out(note)
     out(f"noise: white plateau of the PSD above 0.75 Nyquist; aliasing: {est.aliasing_source}")
     out(f"recorded gains: {r.recorded_source}")
     turb, noise, alias = (d.variance(p) for p in (d.turbulence_psd, d.noise_psd, d.aliasing_psd))

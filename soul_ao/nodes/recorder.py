@@ -28,8 +28,13 @@ also a ROS parameter of the same name (``output``, ``include``, ``exclude``, ``m
   skipped with a warning naming topic and type.
 - At stop (SIGINT, SIGTERM, ``stop_after``) the bag is finished (summary, ``metadata.yaml``) and a
   report is printed per topic: messages recorded and, for frame-convention topics, frames published
-  (last - first + 1 of the frame index), missing and repeated frames. The report is also stored in
+  (last - first + 1 of the frame index), missing and repeated frames, and of the missing ones those never
+  published (the node skipped them) and those published but not recorded (data loss), told apart by
+  the writers' sequence numbers (:mod:`soul_ao.nodes.publication_gaps`). The report is also stored in
   ``metadata.yaml`` ``custom_data`` (key ``soul_ao.recorder.report``, YAML).
+- The run record (configuration, composition, calibration, every node's parameters at the start) is
+  written into the bag, with checkpoints of it and of the report every 2 s
+  (:mod:`soul_ao.nodes.recorder_run`, :mod:`soul_ao.bag.run_info`).
 - The node's parameter services are served by the same take loop (``soul-ao param get recorder
   output`` answers); the recorder's parameters are read-only (they are read once, at start).
 - A path that cannot be created or written, or a write that fails (disk full), stops the recorder at
@@ -57,6 +62,7 @@ from soul_ao.bag.writer import BagWriter, qos_profile
 from soul_ao.errors import BagError, SoulAOError
 from soul_ao.frame_messages import FrameTracker
 from soul_ao.nodes import exit_codes
+from soul_ao.nodes.publication_gaps import PublicationGaps
 
 SYSTEM_TOPICS = ("/rosout", "/parameter_events")
 #: Shortest time between two take rounds [s]: messages arriving meanwhile wait in the readers' queues
@@ -107,6 +113,7 @@ class TopicStats:
     frames: int = 0             #: frames in them (a telemetry batch holds several)
     bytes: int = 0
     tracker: FrameTracker | None = None
+    gaps: PublicationGaps | None = None     #: missing frames: never published, or lost (by sequence number)
 
     def row(self) -> dict[str, Any]:
         """One report row: messages recorded and, for frame topics, frames recorded, frames published
@@ -124,6 +131,8 @@ class TopicStats:
                 repeated=t.repeated,
                 out_of_order=t.out_of_order,
             )
+            if self.gaps is not None:
+                out.update(self.gaps.row())
         return out
 
 
@@ -146,7 +155,7 @@ class RecorderOptions:
 
 def format_report(rows: Sequence[dict[str, Any]]) -> str:
     """A plain-text table of the per-topic report."""
-    table = [("topic", "recorded", "frames", "published", "missing", "repeated", "type")]
+    table = [("topic", "recorded", "frames", "published", "missing", "repeated", "not_published", "lost", "type")]
     for r in rows:
         table.append(
             (
@@ -156,6 +165,8 @@ def format_report(rows: Sequence[dict[str, Any]]) -> str:
                 str(r.get("published", "n/a")),
                 str(r.get("missing", "n/a")),
                 str(r.get("repeated", "n/a")),
+                str(r.get("not_published", "n/a")),
+                str(r.get("lost", "n/a")),
                 r["type"],
             )
         )
@@ -298,6 +309,7 @@ class Recorder:
             stats = TopicStats(topic, schemas.normalize_type(type_name))
             if stats.type_name == schemas.FLOAT32_MULTI_ARRAY:
                 stats.tracker = FrameTracker(topic, infer_step=True)
+                stats.gaps = PublicationGaps()
             self.stats[topic] = stats
             self.subscriptions[topic] = self.node.create_subscription(cls, topic, lambda _msg: None, qos, raw=True)
             self.log.info(f"recording {topic} ({type_name})")
@@ -347,6 +359,10 @@ class Recorder:
                         stats.frames += frames[1]
                         for frame in range(frames[0], frames[0] + frames[1]):
                             stats.tracker.observe(frame)
+                        number = info.get("publication_sequence_number")
+                        if stats.gaps is not None and number:     # the rmw numbers its messages
+                            writer = bytes((info.get("publisher_gid") or {}).get("data") or b"")
+                            stats.gaps.observe(writer, int(number), frames[0], frames[1], stats.tracker.step or 1)
 
     def _write(self, taken: list[tuple[int, str, bytes, int, int]]) -> None:
         """Write what was taken, in receive order."""
@@ -420,6 +436,22 @@ class Recorder:
             self.run.finish(self.writer)
         self.writer.close()
         return rows
+
+
+def print_losses(rows: Sequence[dict[str, Any]]) -> None:
+    """Say on stderr which frames were never published (not data loss) and which were lost (data loss)."""
+    def listing(key: str) -> str:
+        return ", ".join(f"{r['topic']} ({r[key]})" for r in rows if r.get(key))
+
+    if listing("lost"):
+        print(f"recorder: data loss: frames published but not recorded on {listing('lost')}", file=sys.stderr, flush=True)
+    if listing("not_published"):
+        print(f"recorder: frames never published (the nodes skipped them, e.g. behind in real time; the bag "
+              f"holds every frame published) on {listing('not_published')}", file=sys.stderr, flush=True)
+    unexplained = [r["topic"] for r in rows if r.get("missing") and "lost" not in r]
+    if unexplained:
+        print(f"recorder: frames missing (no sequence numbers to tell skipped from lost) on {', '.join(unexplained)}",
+              file=sys.stderr, flush=True)
 
 
 def build_arg_parser() -> argparse.ArgumentParser:
@@ -530,9 +562,7 @@ def main(args: Sequence[str] | None = None) -> int:
             return 2
         print(f"recorder: bag {recorder.output} closed", flush=True)
         print(format_report(rows), flush=True)
-        lost = [r["topic"] for r in rows if r.get("missing")]
-        if lost:
-            print(f"recorder: frames missing on {', '.join(lost)}", file=sys.stderr, flush=True)
+        print_losses(rows)
         if code == exit_codes.FINISHED:
             exit_codes.arm_teardown_cut()       # the bag is whole: a hung ROS teardown is cut (exit 14)
     except SoulAOError as err:
