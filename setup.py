@@ -144,6 +144,8 @@ setup(
     ],
     extras_require={
         "test": ["pytest"],
+        # `soul-ao bag export --aot`: ESO's AO Telemetry format (aotpy brings astropy, ~40 MB)
+        "aot": ["aotpy"],
     },
     zip_safe=True,
     entry_points={

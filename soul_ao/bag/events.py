@@ -290,3 +290,20 @@ def recorded_pacing(path: str | os.PathLike[str]) -> tuple[str | None, float | N
     # each node's steady rate: the median of its reports without the first (start-up) and last (finish)
     steady = [float(np.median(r[1:-1])) for r in rates.values() if len(r) >= 3]
     return pacing, (min(steady) if steady and pacing == "realtime" else None)
+
+
+def loop_opened(path: str | os.PathLike[str], timeline: list[ParameterChange]) -> tuple[int, str] | None:
+    """(first frame, reason) at which the recorded loop was open: a ``loop_opened`` event (the safety,
+    the ASM's limits), the controller's ``loop_closed`` set false (frame it took effect, or 0 when it
+    started open); None if it stayed closed."""
+    found: list[tuple[int, str]] = []
+    for e in read_loop_events(path):
+        if e.get("event") == "loop_opened" and e.get("frame") is not None:
+            found.append((int(e["frame"]), f"{e.get('node', '?')}: {e.get('reason', 'loop opened')}"))
+    for c in timeline:
+        if c.name == "loop_closed" and c.value is False and c.node.rstrip("/").endswith("controller"):
+            if c.source in START_SOURCES:
+                found.append((0, "the controller started with loop_closed false"))
+            elif c.frame is not None:
+                found.append((int(c.frame), "loop_closed set false"))
+    return min(found) if found else None

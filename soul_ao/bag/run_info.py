@@ -110,8 +110,15 @@ def build_run_record(*, config_file: str, overrides: Sequence[str], pacing: str,
 
 
 def dump_run(record: Mapping[str, Any]) -> str:
-    """The run record as the YAML string stored in the bag."""
-    return yaml.safe_dump(dict(record), sort_keys=False, default_flow_style=None, width=1 << 16)
+    """The run record as the YAML string stored in the bag (no anchors: each value written out)."""
+    return yaml.dump(dict(record), Dumper=_PlainDumper, sort_keys=False, default_flow_style=None, width=1 << 16)
+
+
+class _PlainDumper(yaml.SafeDumper):
+    """A safe dumper that writes a value shared by several keys in full each time (no ``&id001``)."""
+
+    def ignore_aliases(self, data: Any) -> bool:
+        return True
 
 
 @dataclass

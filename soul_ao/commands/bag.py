@@ -1,9 +1,11 @@
-"""``soul-ao bag info|repair|view BAG``: what a bag holds (and whether it is damaged), repair of a damaged
-bag, and a companion MCAP that opens in the live view's Foxglove layout.
+"""``soul-ao bag info|repair|view|export BAG``: what a bag holds (and whether it is damaged, and the run it
+holds), repair of a damaged bag, a companion MCAP that opens in the live view's Foxglove layout, and an
+export to ESO's AO Telemetry format.
 
 ``info`` reads every chunk of the bag (checksums included): a damaged bag is listed as far as it can
 be read, each damaged part is described, and the command exits 2 with the advice to run ``repair``.
-``view`` writes the bag's frames as the live view serves them (:mod:`soul_ao.bag.view`).
+``view`` writes the bag's frames as the live view serves them (:mod:`soul_ao.bag.view`); ``export --aot``
+writes an AOT FITS file (:mod:`soul_ao.bag.aot`, needs ``aotpy``: ``pip install 'soul_ao[aot]'``).
 """
 
 from __future__ import annotations
@@ -14,7 +16,8 @@ import sys
 from soul_ao.commands.common import add_config_arguments
 from soul_ao.errors import BagError
 
-HELP = ("bag tools: 'info BAG' (topics, counts, frame gaps, damage), "
+HELP = ("bag tools: 'info BAG' (topics, counts, frame gaps, damage, the run), "
+        "'export BAG --aot FILE.fits' (ESO's AO Telemetry format), "
         "'repair BAG' (recover what a killed writer or a corrupt block left, rebuild metadata.yaml), "
         "'view BAG' (an MCAP of the live view's channels, for config/foxglove_layout.json)")
 
@@ -38,6 +41,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                       help="topics to show, comma-separated (default the live view's)")
     view.add_argument("--histogram-bins", type=int, help="bins of the force histogram (default the live view's, 41)")
     add_config_arguments(view)
+    export = sub.add_parser("export", help="export the loop telemetry to ESO's AO Telemetry format (FITS, aotpy): "
+                                           "WFS measurements, modal and actuator commands, geometry, loop parameters")
+    export.add_argument("bag", help="bag directory")
+    export.add_argument("--aot", metavar="FILE.fits", required=True, help="AOT FITS file to write (must not exist)")
+    export.add_argument("--namespace", default="/soul", help="the graph's namespace (default /soul)")
+    add_config_arguments(export)
 
 
 def print_run(bag: str) -> None:
@@ -70,6 +79,12 @@ def main(args: argparse.Namespace) -> int:
         print("\n".join(export.describe()))
         print("  in Foxglove: Open local file(s) > this file, then Layouts > Import from file > "
               "config/foxglove_layout.json")
+        return 0
+    if args.bag_command == "export":
+        from soul_ao.bag.aot import export_aot
+
+        print("\n".join(export_aot(args.bag, args.aot, namespace=args.namespace, config_path=args.config,
+                                   overrides=args.overrides).describe()))
         return 0
     if args.bag_command == "repair":
         report = repair_bag(args.bag, keep_original=not args.no_backup)

@@ -117,25 +117,6 @@ def run_configuration(args: argparse.Namespace, timeline: list) -> tuple[object,
                     f"overrides {' '.join(overrides) or 'none'})")
 
 
-def loop_opened(path: str, timeline: list) -> tuple[int, str] | None:
-    """(first frame, reason) at which the recorded loop was open: a ``loop_opened`` event (the safety,
-    the ASM's limits), the controller's ``loop_closed`` set false (frame it took effect, or 0 when it
-    started open); None if it stayed closed."""
-    from soul_ao.bag.events import START_SOURCES, read_loop_events
-
-    found: list[tuple[int, str]] = []
-    for e in read_loop_events(path):
-        if e.get("event") == "loop_opened" and e.get("frame") is not None:
-            found.append((int(e["frame"]), f"{e.get('node', '?')}: {e.get('reason', 'loop opened')}"))
-    for c in timeline:
-        if c.name == "loop_closed" and c.value is False and c.node.rstrip("/").endswith("controller"):
-            if c.source in START_SOURCES:
-                found.append((0, "the controller started with loop_closed false"))
-            elif c.frame is not None:
-                found.append((int(c.frame), "loop_closed set false"))
-    return min(found) if found else None
-
-
 def _frame_window(args: argparse.Namespace, timeline: list, gain: np.ndarray | None, delay: int,
                   frames: tuple[int, int]) -> tuple[int | None, int | None, list[str]]:
     """(first, last, notes): the frames to use, the closed-loop ones after the start-up transient unless
@@ -145,6 +126,8 @@ def _frame_window(args: argparse.Namespace, timeline: list, gain: np.ndarray | N
         BagError: the loop was open on frames asked for, or too few closed-loop frames are left.
     """
     first, last, notes = args.first_frame, args.last_frame, []
+    from soul_ao.bag.events import loop_opened
+
     opened = loop_opened(args.bag, timeline)
     if opened is not None:
         at, why = opened
