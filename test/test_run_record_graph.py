@@ -17,6 +17,7 @@ from pathlib import Path
 import pytest
 import yaml
 
+from bag_validate import assert_doctor_clean
 from graph_support import calibration_fixture, domain
 
 graph = pytest.importorskip("soul_ao.nodes.graph")
@@ -87,6 +88,7 @@ def test_run_record_holds_configuration_composition_and_every_node(graph_bag, ca
                 if record.name == RUN_KEY:
                     assert load_config(None, [yaml.safe_load(record.metadata["run"])["configuration"]]) == config
     assert RUN_KEY in names and CHECKPOINT_RECORD in names, names
+    assert_doctor_clean(graph_bag)                    # the checkpoints mid-file are valid MCAP (pymcap-cli)
 
 
 def test_analyze_optimize_info_take_the_run_from_the_bag(graph_bag, capsys) -> None:
@@ -129,6 +131,7 @@ def test_sigkilled_recorder_checkpoint_restored_by_repair(tmp_path, cache) -> No
     assert answered_at is not None and count >= answered_at + 2, f"no checkpoints in 60 s:\n{report}"
     assert not (bag / "metadata.yaml").exists()                       # killed: it never finished the bag
     repair_bag(bag)
+    assert_doctor_clean(bag)
     custom = yaml.safe_load((bag / "metadata.yaml").read_text())["rosbag2_bagfile_information"]["custom_data"]
     assert {RUN_KEY, REPORT_KEY, CHECKPOINT_KEY} <= set(custom), sorted(custom)
     run = read_run(bag)

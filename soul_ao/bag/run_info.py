@@ -24,6 +24,7 @@ versions) gets the configuration given, as before, and the note says the bag rec
 
 from __future__ import annotations
 
+import functools
 import os
 import subprocess
 import time
@@ -45,8 +46,17 @@ CHECKPOINT_KEY = "soul_ao.checkpoint"
 RUN_FORMAT = 1
 
 
+@functools.lru_cache(maxsize=1)
+def _software_version() -> tuple[tuple[str, str], ...]:
+    return tuple(_ask_software_version().items())
+
+
 def software_version() -> dict[str, str]:
-    """soul_ao's version and, in a git checkout, its commit (``+dirty`` when the tree has changes)."""
+    """soul_ao's version and, in a git checkout, its commit (``+dirty`` when the tree has changes); asked once."""
+    return dict(_software_version())
+
+
+def _ask_software_version() -> dict[str, str]:
     import soul_ao
 
     out = {"soul_ao": soul_ao.__version__}

@@ -8,14 +8,16 @@ and asks each one ``list_parameters`` then ``get_parameters`` once. A node witho
 (an observer) is never answered and is left out; it costs nothing but a look every 0.1 s.
 
 The thread stops once every node seen (and at least the four loop nodes, or what ``expect`` names)
-has answered and ``settle_s`` has passed, or at ``window_s``, whichever is first.
+has answered and ``settle_s`` has passed, or at ``window_s``, whichever is first. ``on_change`` is
+called in the thread at its start and after each answer (the recorder builds its run record there,
+not in its take loop, which must not stall: a publisher's history is all that waits for it).
 """
 
 from __future__ import annotations
 
 import threading
 import time
-from typing import Any, Sequence
+from typing import Any, Callable, Sequence
 
 from soul_ao.bag.events import parameter_value
 
@@ -43,7 +45,8 @@ class ParameterSnapshot:
     """
 
     def __init__(self, context: Any, namespace: str, *, exclude: Sequence[str] = (),
-                 expect: Sequence[str] = EXPECTED_NODES, window_s: float = WINDOW_S, settle_s: float = SETTLE_S) -> None:
+                 expect: Sequence[str] = EXPECTED_NODES, window_s: float = WINDOW_S, settle_s: float = SETTLE_S,
+                 on_change: Callable[["ParameterSnapshot"], None] | None = None) -> None:
         import rclpy
         from rclpy.executors import SingleThreadedExecutor
 
@@ -56,6 +59,7 @@ class ParameterSnapshot:
         self.times_ns: dict[str, int] = {}
         self.errors: dict[str, str] = {}
         self.version = 0
+        self.on_change = on_change
         self._stop = threading.Event()
         self.node = rclpy.create_node("_recorder_parameters", namespace=self.namespace, context=context,
                                       start_parameter_services=False)
@@ -107,17 +111,26 @@ class ParameterSnapshot:
             self.version += 1
         return True
 
+    def _changed(self) -> None:
+        if self.on_change is not None:
+            try:
+                self.on_change(self)
+            except Exception as err:  # noqa: BLE001 - the caller's failure must not end the questions
+                self.errors["on_change"] = repr(err)
+
     def _run(self) -> None:
         start = time.monotonic()
         all_answered_at: float | None = None
         try:
+            self._changed()
             while not self._stop.is_set() and time.monotonic() - start < self.window_s:
                 seen = self._nodes()
                 for fqn in seen:
                     if fqn in self.parameters or self._stop.is_set():
                         continue
                     try:
-                        self._ask(fqn)
+                        if self._ask(fqn):
+                            self._changed()
                     except Exception as err:  # noqa: BLE001 - one node's failure leaves the others
                         self.errors[fqn] = str(err)
                 answered = set(self.parameters)

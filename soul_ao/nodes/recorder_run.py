@@ -15,6 +15,7 @@ At close they go into ``metadata.yaml`` ``custom_data`` and a final ``soul_ao.ru
 
 from __future__ import annotations
 
+import threading
 import time
 from typing import Any, Callable
 
@@ -27,6 +28,8 @@ from soul_ao.errors import SoulAOError
 CHECKPOINT_PERIOD_S = 2.0
 #: The common parameters whose values make the run's configuration, in the order the record gives them.
 COMMON_PARAMETERS = ("config_file", "overrides", "pacing", "max_frames")
+#: libyaml's dumper when there (~10x faster: a checkpoint is written from the take loop)
+_DUMPER = getattr(yaml, "CSafeDumper", yaml.SafeDumper)
 #: Loop nodes asked for the configuration, in this order (the controller holds the profile).
 CONFIG_NODES = ("controller", "turbulence_source", "wfs_camera", "asm")
 
@@ -49,6 +52,9 @@ def declare_run_parameters(node: Any) -> dict[str, Any]:
 class RunCapture:
     """The run record of a recording, built from the nodes' answers, and its checkpoints.
 
+    The record is built (configuration loaded, YAML written) in the snapshot's thread each time a
+    node answers; the take loop only writes the ready strings.
+
     Args:
         node: the recorder's rclpy node (its context and namespace).
         report: returns the recorder's report rows so far.
@@ -61,18 +67,19 @@ class RunCapture:
         self.log = node.get_logger()
         self.own = declare_run_parameters(node)
         self.report, self.report_key = report, report_key
-        self.snapshot = ParameterSnapshot(node.context, node.get_namespace(), exclude=[node.get_fully_qualified_name()])
-        self._version = -1
+        self._lock = threading.Lock()
         self._run_yaml: str | None = None
+        self._built_version = -1
         self._next_checkpoint = 0.0
+        self._written_version = -1
         self.checkpoints = 0
+        self.snapshot = ParameterSnapshot(node.context, node.get_namespace(), exclude=[node.get_fully_qualified_name()],
+                                          on_change=self.rebuild)
 
-    def run_yaml(self) -> str | None:
-        """The run record as YAML (rebuilt when a node answered since), or None if it cannot be built."""
-        version, parameters, times = self.snapshot.snapshot()
-        if version == self._version:
-            return self._run_yaml
-        self._version = version
+    def rebuild(self, snapshot: Any = None) -> None:
+        """Build the run record from the answers so far of ``snapshot`` (default this one's; the
+        configuration: the loop nodes' common parameters, the controller's first, else the recorder's own)."""
+        version, parameters, times = (snapshot or self.snapshot).snapshot()
         common, source = dict(self.own), "the recorder's parameters (no loop node answered yet)"
         for name in CONFIG_NODES:
             declared = next((v for node, v in parameters.items() if node.rstrip("/").endswith("/" + name)), None)
@@ -86,27 +93,29 @@ class RunCapture:
                                       pacing=str(common["pacing"]), max_frames=int(common["max_frames"] or 0),
                                       composition=str(self.own["run_composition"]), parameters=parameters,
                                       parameters_time_ns=times, configuration_source=source)
+            text: str | None = dump_run(record)
         except SoulAOError as err:
             self.log.warning(f"no run record in the bag: the run's configuration does not load here ({err})")
-            self._run_yaml = None
-            return None
-        self._run_yaml = dump_run(record)
-        return self._run_yaml
+            text = None
+        with self._lock:
+            self._run_yaml, self._built_version = text, version
 
     def custom_data(self) -> dict[str, str]:
-        """custom_data of the bag: the run record and the report so far."""
-        out = {self.report_key: yaml.safe_dump(self.report(), sort_keys=False)}
-        text = self.run_yaml()
+        """custom_data of the bag: the run record (as last built) and the report so far."""
+        out = {self.report_key: yaml.dump(self.report(), Dumper=_DUMPER, sort_keys=False)}
+        with self._lock:
+            text = self._run_yaml
         if text is not None:
             out[RUN_KEY] = text
         return out
 
     def tick(self, writer: Any) -> None:
-        """Write a checkpoint if one is due, or a node answered since the last (called from the take loop)."""
+        """Write a checkpoint if one is due, or the record changed since the last (called from the take loop)."""
         now = time.monotonic()
-        if now < self._next_checkpoint and self.snapshot.version == self._version:
+        if now < self._next_checkpoint and self._built_version == self._written_version:
             return
         self._next_checkpoint = now + CHECKPOINT_PERIOD_S
+        self._written_version = self._built_version
         name, data = checkpoint_record(self.custom_data())
         writer.write_metadata(name, data)
         self.checkpoints += 1
@@ -114,6 +123,7 @@ class RunCapture:
     def finish(self, writer: Any) -> None:
         """Put the run record and report into the bag being closed (custom_data, final ``soul_ao.run`` record)."""
         self.snapshot.close()
+        self.rebuild()
         custom = self.custom_data()
         writer.custom_data.update(custom)
         if RUN_KEY in custom:
