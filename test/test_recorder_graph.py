@@ -110,3 +110,16 @@ def test_analyze_graph_bag(graph_bag, capsys) -> None:
     row = next(line for line in out.splitlines() if line.strip().startswith("1-30 "))
     res_var, pol_var = float(row.split()[1]), float(row.split()[3])
     assert res_var < pol_var
+
+
+def test_a_recorder_started_apart_asks_the_nodes_for_the_run(graph_bag) -> None:
+    """Issue 16 §1: a recorder outside the graph (no common parameters of its own) records the configuration
+    the loop nodes declare, and every loop node's parameters, asked through their parameter services."""
+    from soul_ao.bag.run_info import read_run
+    from soul_ao.config import load_config
+
+    bag, _ = graph_bag
+    run = read_run(bag)
+    assert run is not None and run.configuration_source == "node controller's parameters"
+    assert run.config() == load_config(None, OVERRIDES) and run.overrides == OVERRIDES
+    assert {f"/soul/{n}" for n in ("turbulence_source", "wfs_camera", "controller", "asm")} <= set(run.parameters)

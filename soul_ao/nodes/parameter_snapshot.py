@@ -36,7 +36,8 @@ def _plain(value: Any) -> Any:
 
 
 class ParameterSnapshot:
-    """Ask each node of ``namespace`` (but ``exclude``) for its parameters once, in a thread.
+    """Ask each node of ``namespace`` (every namespace when it is ``/``: a recorder started apart),
+    but ``exclude``, for its parameters once, in a thread. ``expect``: node names (any namespace).
 
     Attributes (read under :attr:`lock`):
         parameters: fully qualified node name -> {parameter: value}.
@@ -52,7 +53,7 @@ class ParameterSnapshot:
 
         self.namespace = "/" + namespace.strip("/") if namespace.strip("/") else "/"
         self.exclude = {self._fqn(n) for n in exclude}
-        self.expect = {self._fqn(n) for n in expect}
+        self.expect = set(expect)
         self.window_s, self.settle_s = float(window_s), float(settle_s)
         self.lock = threading.Lock()
         self.parameters: dict[str, dict[str, Any]] = {}
@@ -80,7 +81,8 @@ class ParameterSnapshot:
         out = []
         for name, ns in self.node.get_node_names_and_namespaces():
             fqn = f"{ns.rstrip('/')}/{name}"
-            if ns.rstrip("/") == self.namespace.rstrip("/") and not name.startswith("_") and fqn not in self.exclude:
+            mine = self.namespace == "/" or ns.rstrip("/") == self.namespace.rstrip("/")
+            if mine and not name.startswith("_") and fqn not in self.exclude:
                 out.append(fqn)
         return out
 
@@ -134,7 +136,7 @@ class ParameterSnapshot:
                     except Exception as err:  # noqa: BLE001 - one node's failure leaves the others
                         self.errors[fqn] = str(err)
                 answered = set(self.parameters)
-                if self.expect <= answered and set(seen) <= answered:
+                if self.expect <= {n.rsplit("/", 1)[-1] for n in answered} and set(seen) <= answered:
                     all_answered_at = all_answered_at or time.monotonic()
                     if time.monotonic() - all_answered_at >= self.settle_s:
                         break
