@@ -76,6 +76,17 @@ def test_analyze_and_view_take_the_run_from_the_bag_and_say_what_overrides_it(ol
     assert "run:" in out and "loop 250.0 Hz" in out and "pacing realtime" in out, out
 
 
+def test_compare_takes_each_run_from_its_own_bag(old_and_new, capsys) -> None:
+    old, new = old_and_new
+    assert cli(["compare", str(new), str(old), "--set", f"controller.n_controlled={N_MODES}"]) == 0
+    out = capsys.readouterr().out
+    a_line, b_line = (line for line in out.splitlines() if line.startswith(("A: ", "B: ")))
+    assert "250 Hz" in a_line and "1000 Hz" in b_line, out
+    assert "from the bag (configuration: the run's, recorded in the bag; --set controller.n_controlled=50 " \
+           "changes nothing of it)" in out, out
+    assert "the bag does not record them" in out, out
+
+
 def test_bag_info_counts_no_missing_frame_on_an_image_recorded_every_10_frames(tmp_path, capsys) -> None:
     """Defect 3: images published every 10 frames are complete, not 9 in 10 missing."""
     bag = tmp_path / "images"
