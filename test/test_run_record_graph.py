@@ -107,7 +107,7 @@ def test_analyze_optimize_info_take_the_run_from_the_bag(graph_bag, capsys) -> N
     assert "run:" in out and "loop 250.0 Hz" in out and "composition turbulence_source+wfs_camera, controller+asm" in out, out
 
 
-def test_sigkilled_recorder_checkpoint_restored_by_repair(tmp_path, cache) -> None:
+def test_sigkilled_recorder_checkpoint_restored_by_repair(tmp_path, cache, capsys) -> None:
     from soul_ao.bag.repair import repair_bag
     from soul_ao.bag.run_info import CHECKPOINT_KEY, RUN_KEY, read_run
     from soul_ao.nodes.recorder import REPORT_KEY
@@ -130,6 +130,10 @@ def test_sigkilled_recorder_checkpoint_restored_by_repair(tmp_path, cache) -> No
         loop.stop()
     assert answered_at is not None and count >= answered_at + 2, f"no checkpoints in 60 s:\n{report}"
     assert not (bag / "metadata.yaml").exists()                       # killed: it never finished the bag
+    from soul_ao.cli import main as cli
+
+    assert cli(["bag", "info", str(bag)]) == 2
+    assert "run: not readable in a damaged bag" in capsys.readouterr().out
     repair_bag(bag)
     assert_doctor_clean(bag)
     custom = yaml.safe_load((bag / "metadata.yaml").read_text())["rosbag2_bagfile_information"]["custom_data"]
@@ -140,3 +144,6 @@ def test_sigkilled_recorder_checkpoint_restored_by_repair(tmp_path, cache) -> No
     assert run.configuration["loop"]["frame_rate_hz"] == 250.0
     rows = {r["topic"]: r for r in yaml.safe_load(custom[REPORT_KEY])}
     assert rows["/soul/modal_command"]["recorded"] > 0, rows["/soul/modal_command"]
+    assert cli(["bag", "info", str(bag)]) == 0                          # the repaired bag shows its run
+    out = capsys.readouterr().out
+    assert "loop 250.0 Hz" in out and "restored from the recorder's last checkpoint" in out, out

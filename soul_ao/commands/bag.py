@@ -49,7 +49,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_config_arguments(export)
 
 
-def print_run(bag: str) -> None:
+def print_run(bag: str, *, damaged: bool = False) -> None:
     """The run the bag holds (its run record, :mod:`soul_ao.bag.run_info`), or that it records none."""
     from soul_ao.bag.run_info import read_run
 
@@ -57,6 +57,10 @@ def print_run(bag: str) -> None:
         run = read_run(bag)
     except BagError as err:
         print(f"run: unreadable ({err})")
+        return
+    if run is None and damaged:
+        print("run: not readable in a damaged bag (a killed recorder's last checkpoint of it is restored by "
+              "soul-ao bag repair)")
         return
     if run is None:
         print("run: not recorded (a bag of an older soul_ao): analyze, compare, optimize and bag view take the "
@@ -118,7 +122,7 @@ def main(args: argparse.Namespace) -> int:
                 except BagError as err:  # not the frame convention: say so, keep listing
                     line += f"  (no frame index: {err})"
             print(line)
-    print_run(args.bag)
+    print_run(args.bag, damaged=check.damaged)
     if check.damaged:
         print("damaged:")
         for line in check.describe_damage():

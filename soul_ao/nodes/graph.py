@@ -3,7 +3,8 @@
 :class:`LoopGraph` runs each node (``turbulence_source``, ``wfs_camera``, ``controller``, ``asm``, and
 ``recorder`` when asked) as its own process, ``python -m soul_ao.nodes.<name> --ros-args ...``, with
 one parameter file for the common parameters (``config_file``, ``overrides``, ``pacing``,
-``max_frames``) and per-node parameters, under a namespace (default ``/soul``), in its own ROS domain
+``max_frames``) and per-node parameters (the recorder's ``run_composition``: which loop nodes share a
+process, for the bag's run record), under a namespace (default ``/soul``), in its own ROS domain
 if given, with ``OPENBLAS_NUM_THREADS=1`` (4 processes on 2 cores; each node also limits BLAS to one
 thread itself, so the same seed gives the same bits however it is started).
 Each process gets its own process group and is stopped by it (SIGINT, then SIGTERM, then SIGKILL):

@@ -21,8 +21,9 @@ from typing import Any, Callable, Sequence
 
 from soul_ao.bag.events import parameter_value
 
-#: Seconds the snapshot keeps looking for nodes at most.
-WINDOW_S = 30.0
+#: Seconds the snapshot keeps looking for nodes at most (a node answers once it spins: after its
+#: calibration, which a first run builds for ~100 s).
+WINDOW_S = 300.0
 #: Seconds it keeps looking after every expected node answered (a node that comes up just after).
 SETTLE_S = 2.0
 #: Seconds one request may take.
