@@ -15,21 +15,19 @@ At close they go into ``metadata.yaml`` ``custom_data`` and a final ``soul_ao.ru
 
 from __future__ import annotations
 
+import json
 import threading
 import time
 from typing import Any, Callable
 
-import yaml
 
-from soul_ao.bag.run_info import RUN_KEY, build_run_record, checkpoint_record, dump_run
+from soul_ao.bag.run_info import RUN_KEY, build_run_record, checkpoint_record, dump_run, software_version
 from soul_ao.errors import SoulAOError
 
 #: Seconds between two checkpoints.
 CHECKPOINT_PERIOD_S = 2.0
 #: The common parameters whose values make the run's configuration, in the order the record gives them.
 COMMON_PARAMETERS = ("config_file", "overrides", "pacing", "max_frames")
-#: libyaml's dumper when there (~10x faster: a checkpoint is written from the take loop)
-_DUMPER = getattr(yaml, "CSafeDumper", yaml.SafeDumper)
 #: Loop nodes asked for the configuration, in this order (the controller holds the profile).
 CONFIG_NODES = ("controller", "turbulence_source", "wfs_camera", "asm")
 
@@ -73,6 +71,10 @@ class RunCapture:
         self._next_checkpoint = 0.0
         self._written_version = -1
         self.checkpoints = 0
+        # What a record's first build would import (the system's modules: ~2.5 s) and ask (git), done
+        # now, before the recorder subscribes, not in a thread competing with its take loop.
+        import soul_ao.system  # noqa: F401
+        software_version()
         self.snapshot = ParameterSnapshot(node.context, node.get_namespace(), exclude=[node.get_fully_qualified_name()],
                                           on_change=self.rebuild)
 
@@ -101,8 +103,9 @@ class RunCapture:
             self._run_yaml, self._built_version = text, version
 
     def custom_data(self) -> dict[str, str]:
-        """custom_data of the bag: the run record (as last built) and the report so far."""
-        out = {self.report_key: yaml.dump(self.report(), Dumper=_DUMPER, sort_keys=False)}
+        """custom_data of a checkpoint: the run record (as last built) and the report so far, as JSON
+        (YAML reads it; ~100x faster to write than YAML, and this runs in the take loop)."""
+        out = {self.report_key: json.dumps(self.report())}
         with self._lock:
             text = self._run_yaml
         if text is not None:
@@ -121,10 +124,12 @@ class RunCapture:
         self.checkpoints += 1
 
     def finish(self, writer: Any) -> None:
-        """Put the run record and report into the bag being closed (custom_data, final ``soul_ao.run`` record)."""
+        """Put the run record into the bag being closed (custom_data, final ``soul_ao.run`` record; the
+        recorder puts its report there)."""
         self.snapshot.close()
         self.rebuild()
-        custom = self.custom_data()
-        writer.custom_data.update(custom)
-        if RUN_KEY in custom:
-            writer.metadata_records[RUN_KEY] = {"run": custom[RUN_KEY]}
+        with self._lock:
+            text = self._run_yaml
+        if text is not None:
+            writer.custom_data[RUN_KEY] = text
+            writer.metadata_records[RUN_KEY] = {"run": text}
