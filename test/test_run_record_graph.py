@@ -147,3 +147,20 @@ def test_sigkilled_recorder_checkpoint_restored_by_repair(tmp_path, cache, capsy
     assert cli(["bag", "info", str(bag)]) == 0                          # the repaired bag shows its run
     out = capsys.readouterr().out
     assert "loop 250.0 Hz" in out and "restored from the recorder's last checkpoint" in out, out
+
+
+def test_a_composed_recorder_writes_the_run_record_too(tmp_path, cache) -> None:
+    """The recorder in the turbulence source's process (``LoopGraph(recorder_composed=True)``) asks the nodes
+    as a recorder of its own does."""
+    from soul_ao.bag.run_info import read_run
+
+    bag = tmp_path / "composed"
+    with graph.LoopGraph(overrides=OVERRIDES, pacing="lockstep", domain_id=domain(), max_frames=200,
+                         with_recorder=True, recorder_composed=True, composed=COMPOSED,
+                         env={"SOUL_AO_CACHE": str(cache)}, node_parameters={"recorder": {"output": str(bag)}}) as loop:
+        finished = loop.wait(90)
+        report = loop.report()
+    assert finished and (bag / "metadata.yaml").exists(), report
+    run = read_run(bag)
+    assert run is not None and {f"/soul/{n}" for n in LOOP_NODES} <= set(run.parameters), (run, report)
+    assert run.composition == "turbulence_source+wfs_camera+recorder, controller+asm", run.composition

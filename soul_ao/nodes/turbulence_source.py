@@ -1,7 +1,11 @@
 """``turbulence_source``: the frozen-flow atmosphere, and the loop's frame clock.
 
-Publishes ``turbulence_opd`` (rows, columns; nm OPD, 0 outside the pupil) and ``turbulence_modes``
-(modes; nm) for frame ``k``, from :class:`soul_ao.stages.TurbulenceStage`.
+Publishes for frame ``k``, from :class:`soul_ao.stages.TurbulenceStage`: ``turbulence_modes``
+(modes; nm), ``turbulence_variance`` (1 value: the OPD's variance over the pupil, piston removed,
+nm^2; with the modes it gives the fitting error) and ``turbulence_opd`` (rows, columns; nm OPD, 0
+outside the pupil): every frame when the WFS needs the map (pyramid, Shack-Hartmann, a
+mis-registered mirror: :func:`soul_ao.stages.needs_opd_map`), else every
+``telemetry.image_every_frames`` frames, as an image (the fast model sees the modes and the variance).
 
 Pacing:
 
@@ -9,8 +13,14 @@ Pacing:
   been seen (the shape the WFS needs to measure it), so at most ``d`` frames are in flight and no
   frame is ever dropped. Frame ``k + 1`` is computed right after ``k`` is published, while the rest
   of the loop works.
+- ``paced``: lock-step (the same frames, bit for bit), with frame ``k`` also held until its
+  wall-clock time ``t0 + k / loop.frame_rate_hz`` (``t0`` the release of the first frame): the loop
+  runs at its rate whenever the machine can. A frame released more than one period after its time
+  counts as ``behind`` in the diagnostics and re-anchors the clock (no burst to catch up): the
+  loop then runs slower than asked, and only slower, never differently.
 - ``realtime``: a timer at ``loop.frame_rate_hz`` publishes one frame per tick; a tick that comes
-  later than one frame period after its due time counts as a missed deadline.
+  later than one frame period after its due time counts as a missed deadline. The source reads
+  ``actuator_positions`` only until its first frame is known (a wake-up per frame saved).
 
 Start and rejoin: the first ``actuator_positions`` message seen (frame ``p``) sets the first frame
 published, ``max(0, p - d + 1)``; on a fresh loop that is 0 (the ASM's initial flat frames), after a
@@ -40,10 +50,10 @@ import numpy as np
 
 from soul_ao.errors import ParameterError
 from soul_ao.nodes.base import LoopNode, run_node
-from soul_ao.stages import TurbulenceFrame, TurbulenceStage
+from soul_ao.stages import TurbulenceFrame, TurbulenceStage, needs_opd_map
 
 #: The loop's array topics (images apart), each of which a recorder must read before frame 0.
-RECORDED_TOPICS = ("turbulence_opd", "turbulence_modes", "slopes", "actuator_commands", "actuator_positions",
+RECORDED_TOPICS = ("turbulence_opd", "turbulence_modes", "turbulence_variance", "slopes", "actuator_commands", "actuator_positions",
                    "asm_limits", "residual_modes", "strehl", "modal_measurement", "modal_command", "actuator_forces")
 #: Names of the loop's own nodes (their readers are not an audience).
 LOOP_NODE_NAMES = ("turbulence_source", "wfs_camera", "controller", "asm")
@@ -67,12 +77,17 @@ class TurbulenceSourceNode(LoopNode):
         self.opd_shape = (n, n)
         self.array_publisher("turbulence_opd")
         self.array_publisher("turbulence_modes")
+        self.array_publisher("turbulence_variance")
+        #: whether the WFS reads the OPD map every frame (else it is an image, every image_every frames)
+        self.map_every_frame = needs_opd_map(self.system)
         self.positions_seen = -1
         self.next_frame: int | None = None
         self.ready: TurbulenceFrame | None = None
         self.frame_time_s = self.config.loop.frame_time_s
         self.subscribe_array("actuator_positions", (self.system.asm.n_actuators,), self.on_positions)
         self.t0: float | None = None
+        #: paced: frames released more than one period after their wall-clock time
+        self.behind = 0
         self.wait_for_subscribers = int(self.declare_parameter("wait_for_subscribers", 1).value)
         self.wait_for_recorder = bool(self.declare_parameter("wait_for_recorder", False).value)
         self.audience_ready = self.wait_for_subscribers <= 0 and not self.wait_for_recorder
@@ -83,6 +98,8 @@ class TurbulenceSourceNode(LoopNode):
         super().start_timers()
         if self.pacing == "realtime":
             self.timer = self.create_timer(self.frame_time_s, self.on_tick)
+        elif self.pacing == "paced":                    # releases a frame whose inputs came before its time
+            self.timer = self.create_timer(self.frame_time_s, self.on_pace_tick)
         if not self.audience_ready:
             self.audience_timer = self.create_timer(0.05, self.check_audience)
 
@@ -95,24 +112,32 @@ class TurbulenceSourceNode(LoopNode):
             self.audience_ready = True
             self.destroy_timer(self.audience_timer)
             self.get_logger().info(f"{max(counts)} subscribers: starting")
-            if self.pacing == "lockstep":
+            if self.lockstep:
                 self.release()
 
     def recorder_ready(self) -> bool:
         """Whether every array topic of the loop has a DDS reader of a node other than the loop's own.
 
         (By node name, not by count: a composed process serves its own readers without DDS, so
-        how many loop readers DDS sees depends on the composition. Reliable readers only: a
+        how many loop readers DDS sees depends on the composition; a recorder composed into this
+        process records the topics published here without a reader: the bus says whether it does. Reliable readers only: a
         best-effort observer, the live view, may match before the recorder and records nothing.)
         """
         from rclpy.qos import ReliabilityPolicy
 
         images = ("mirror_opd", "wfs_frame") if self.config.wfs.model == "pyramid" else ("mirror_opd",)
         topics = (*RECORDED_TOPICS, *(t for t in images if self.image_every))
-        return all(any(info.node_name not in LOOP_NODE_NAMES
-                       and info.qos_profile.reliability == ReliabilityPolicy.RELIABLE
-                       for info in self.get_subscriptions_info_by_topic(self.resolve_topic_name(t)))
-                   for t in topics)
+        def recorded(topic: str) -> bool:
+            resolved = self.resolve_topic_name(topic)
+            if self.bus is not None and resolved in self.bus.published:   # published in this process
+                return self.bus.recorded(resolved) or self.bus.recorder is None and dds_reader(resolved)
+            return dds_reader(resolved)
+
+        def dds_reader(resolved: str) -> bool:
+            return any(info.node_name not in LOOP_NODE_NAMES and info.qos_profile.reliability == ReliabilityPolicy.RELIABLE
+                       for info in self.get_subscriptions_info_by_topic(resolved))
+
+        return all(recorded(t) for t in topics)
 
     # --- parameters ------------------------------------------------------------------------------
     def validate_changes(self, changes: dict[str, Any], merged: dict[str, Any]) -> None:
@@ -143,9 +168,18 @@ class TurbulenceSourceNode(LoopNode):
     def on_positions(self, frame: int, positions: np.ndarray, received_ns: int) -> None:
         if self.next_frame is None:
             self.start_at(max(0, frame - self.delay + 1))
+            if not self.lockstep:       # real time needs only the first (where the loop stands)
+                self.executor.create_task(self.stop_taking_positions)
         self.positions_seen = max(self.positions_seen, frame)
-        if self.pacing == "lockstep":
+        if self.lockstep:
             self.release()
+
+    def stop_taking_positions(self) -> None:
+        """Real time: drop the DDS reader of ``actuator_positions`` once the start frame is known, so
+        that no frame costs this process a wake-up for a message it does not use."""
+        resolved = self.resolve_topic_name("actuator_positions")
+        for subscription in [s for s in self.subscriptions if s.topic_name == resolved]:
+            self.destroy_subscription(subscription)
 
     def start_at(self, frame: int) -> None:
         """Step the atmosphere (same seed) to ``frame`` and make it the next one published."""
@@ -169,7 +203,9 @@ class TurbulenceSourceNode(LoopNode):
         started = time.perf_counter()
         frame = self.ready
         assert frame is not None
-        self.publish_array("turbulence_opd", frame.frame, frame.opd_nm, ("rows", "columns"))
+        if self.map_every_frame or self.image_due(frame.frame):
+            self.publish_array("turbulence_opd", frame.frame, frame.opd_nm, ("rows", "columns"))
+        self.publish_array("turbulence_variance", frame.frame, frame.variance_nm2, ("values",))
         self.publish_array("turbulence_modes", frame.frame, frame.modes_nm, ("modes",))
         self.frame_done(frame.frame, started)
         self.next_frame = frame.frame + 1
@@ -178,8 +214,36 @@ class TurbulenceSourceNode(LoopNode):
             self.finish()
 
     def release(self) -> None:
+        """Publish every prepared frame whose mirror shape has been seen (lock-step) and, paced,
+        whose wall-clock time has come."""
         while self.audience_ready and self.ready is not None and self.ready.frame <= self.positions_seen:
+            if self.pacing == "paced" and not self.frame_time_reached(self.ready.frame):
+                return                                  # the timer releases it at its time
             self.publish_ready()
+
+    def frame_time_reached(self, frame: int) -> bool:
+        """Paced: whether ``frame``'s wall-clock time has come; a frame more than one period past its
+        time counts as behind and re-anchors the clock (the loop slows down, never bursts)."""
+        if self.t0 is None:
+            return False                    # the first frame waits for a tick, which sets the clock
+        now = time.perf_counter()
+        due = self.t0 + frame * self.frame_time_s
+        if now < due:
+            return False
+        if now - due > self.frame_time_s:
+            self.behind += 1
+            self.t0 = now - frame * self.frame_time_s
+        return True
+
+    def on_pace_tick(self) -> None:
+        """Paced: the frame clock. The first releasable frame's time is this tick's scheduled time, so
+        that every later frame's time is a tick's scheduled time too (a timer fires at or after it)."""
+        if self.t0 is None and self.audience_ready and self.ready is not None \
+                and self.ready.frame <= self.positions_seen:
+            until_next_s = (self.timer.time_until_next_call() or 0) * 1e-9
+            tick = time.perf_counter() + min(until_next_s, self.frame_time_s) - self.frame_time_s
+            self.t0 = tick - self.ready.frame * self.frame_time_s
+        self.release()
 
     def on_tick(self) -> None:
         if self.ready is None or not self.audience_ready:
@@ -195,7 +259,7 @@ class TurbulenceSourceNode(LoopNode):
 
     def extra_diagnostics(self) -> dict[str, Any]:
         rate = self.config.loop.frame_rate_hz
-        return {"frame_rate_hz": rate}
+        return {"frame_rate_hz": rate, **({"behind": self.behind} if self.pacing == "paced" else {})}
 
 
 def main(args: list[str] | None = None) -> int:
