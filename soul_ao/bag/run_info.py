@@ -124,7 +124,7 @@ def dump_run(record: Mapping[str, Any]) -> str:
     return yaml.dump(dict(record), Dumper=_PlainDumper, sort_keys=False, default_flow_style=None, width=1 << 16)
 
 
-class _PlainDumper(yaml.SafeDumper):
+class _PlainDumper(getattr(yaml, "CSafeDumper", yaml.SafeDumper)):  # type: ignore[misc]  # libyaml: ~3x faster
     """A safe dumper that writes a value shared by several keys in full each time (no ``&id001``)."""
 
     def ignore_aliases(self, data: Any) -> bool:

@@ -5,12 +5,14 @@ never sees them, and which nodes it misses changes from run to run. :class:`Para
 instead: a hidden node (``_recorder_parameters``) in the recorder's context (the same DDS
 participant: no second discovery) looks, in a thread, at the nodes of the namespace as they appear
 and asks each one ``list_parameters`` then ``get_parameters`` once. A node without parameter services
-(an observer) is never answered and is left out; it costs nothing but a look every 0.1 s.
+(an observer) is never answered and is left out; it costs nothing but a look every 0.1 s (every
+1 s after the first 10 s).
 
 The thread stops once every node seen (and at least the four loop nodes, or what ``expect`` names)
 has answered and ``settle_s`` has passed, or at ``window_s``, whichever is first. ``on_change`` is
-called in the thread at its start and after each answer (the recorder builds its run record there,
-not in its take loop, which must not stall: a publisher's history is all that waits for it).
+called in the thread once the expected nodes have answered, or when answers stopped coming for
+``settle_s`` (the recorder builds its run record there, not in its take loop, which must not
+stall: a publisher's history is all that waits for it).
 """
 
 from __future__ import annotations
@@ -124,8 +126,8 @@ class ParameterSnapshot:
     def _run(self) -> None:
         start = time.monotonic()
         all_answered_at: float | None = None
+        last_answer: float | None = None      # answers not yet handed to on_change: their time
         try:
-            self._changed()
             while not self._stop.is_set() and time.monotonic() - start < self.window_s:
                 seen = self._nodes()
                 for fqn in seen:
@@ -133,17 +135,24 @@ class ParameterSnapshot:
                         continue
                     try:
                         if self._ask(fqn):
-                            self._changed()
+                            last_answer = time.monotonic()
                     except Exception as err:  # noqa: BLE001 - one node's failure leaves the others
                         self.errors[fqn] = str(err)
                 answered = set(self.parameters)
-                if self.expect <= {n.rsplit("/", 1)[-1] for n in answered} and set(seen) <= answered:
+                complete = self.expect <= {n.rsplit("/", 1)[-1] for n in answered} and set(seen) <= answered
+                # on_change once the expected nodes answered, or answers stopped coming for settle_s:
+                # a few calls per run, not one per node (each costs the caller ~50 ms of CPU)
+                if last_answer is not None and (complete or time.monotonic() - last_answer >= self.settle_s):
+                    last_answer = None
+                    self._changed()
+                if complete:
                     all_answered_at = all_answered_at or time.monotonic()
                     if time.monotonic() - all_answered_at >= self.settle_s:
                         break
                 else:
                     all_answered_at = None
-                self.executor.spin_once(timeout_sec=0.1)
+                # a look every 0.1 s while the graph comes up, then every 1 s (nodes coming late)
+                self.executor.spin_once(timeout_sec=0.1 if time.monotonic() - start < SETTLE_S * 5 else 1.0)
         except Exception as err:  # noqa: BLE001 - context shut down under the thread: stop
             self.errors["snapshot"] = str(err)
 

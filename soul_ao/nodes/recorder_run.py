@@ -47,6 +47,14 @@ def declare_run_parameters(node: Any) -> dict[str, Any]:
     return values
 
 
+class _NoAnswers:
+    """A snapshot with no answer yet (the first record: the recorder's own parameters)."""
+
+    @staticmethod
+    def snapshot() -> tuple[int, dict, dict]:
+        return 0, {}, {}
+
+
 class RunCapture:
     """The run record of a recording, built from the nodes' answers, and its checkpoints.
 
@@ -75,6 +83,9 @@ class RunCapture:
         # now, before the recorder subscribes, not in a thread competing with its take loop.
         import soul_ao.system  # noqa: F401
         software_version()
+        self._configs: dict[tuple[str, tuple[str, ...]], Any] = {}
+        self.snapshot: Any = None
+        self.rebuild(_NoAnswers())              # the record of the recorder's own parameters, at once
         self.snapshot = ParameterSnapshot(node.context, node.get_namespace(), exclude=[node.get_fully_qualified_name()],
                                           on_change=self.rebuild)
 
@@ -89,9 +100,14 @@ class RunCapture:
                 common = {k: declared.get(k, common[k]) for k in COMMON_PARAMETERS}
                 source = f"node {name}'s parameters"
                 break
+        config_file, overrides = str(common["config_file"] or ""), tuple(str(o) for o in common.get("overrides") or [])
         try:
-            record = build_run_record(config_file=str(common["config_file"] or ""),
-                                      overrides=[str(o) for o in common.get("overrides") or []],
+            if (config_file, overrides) not in self._configs:   # loaded once (~20 ms), not per build
+                from soul_ao.config import load_config
+
+                self._configs[config_file, overrides] = load_config(config_file or None, list(overrides))
+            record = build_run_record(config_file=config_file, overrides=overrides,
+                                      config=self._configs[config_file, overrides],
                                       pacing=str(common["pacing"]), max_frames=int(common["max_frames"] or 0),
                                       composition=str(self.own["run_composition"]), parameters=parameters,
                                       parameters_time_ns=times, configuration_source=source)
