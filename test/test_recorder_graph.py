@@ -17,7 +17,7 @@ N_FRAMES = 300
 OVERRIDES = ["wfs.n_subapertures=10", "modes.n_modes=60", "controller.n_controlled=50", "wfs.model=fast"]
 BATCH_FRAMES, IMAGE_EVERY = 50, 10               # the default telemetry.batch_frames and image_every_frames
 TELEMETRY_TOPICS = ("residual_modes", "strehl", "modal_measurement", "modal_command", "actuator_forces")
-LOOP_TOPICS = ("turbulence_opd", "turbulence_modes", "slopes", "actuator_commands", "actuator_positions",
+LOOP_TOPICS = ("turbulence_modes", "slopes", "actuator_commands", "actuator_positions",
                "asm_limits", *TELEMETRY_TOPICS)
 
 
@@ -66,9 +66,10 @@ def test_graph_bag_published_equals_recorded(graph_bag) -> None:
     for name in TELEMETRY_TOPICS:                 # batches: fewer messages than frames, every frame there
         r = rows[f"/soul/{name}"]
         assert r["recorded"] == -(-r["frames"] // BATCH_FRAMES), r
-    r = rows["/soul/mirror_opd"]                  # a decimated image: every IMAGE_EVERY-th frame, none missing
-    assert (r["every"], r["missing"], r["first_frame"] % IMAGE_EVERY) == (IMAGE_EVERY, 0, 0), r
-    assert r["published"] == r["recorded"] >= N_FRAMES // IMAGE_EVERY, r
+    for name in ("mirror_opd", "turbulence_opd"):  # decimated images (the fast WFS reads no OPD map): every
+        r = rows[f"/soul/{name}"]                  # IMAGE_EVERY-th frame, none missing
+        assert (r["every"], r["missing"], r["first_frame"] % IMAGE_EVERY) == (IMAGE_EVERY, 0, 0), r
+        assert r["published"] == r["recorded"] >= N_FRAMES // IMAGE_EVERY, r
     assert "/soul/loop_events" in rows and "/parameter_events" in rows and "/rosout" in rows
 
 
