@@ -144,7 +144,8 @@ class TopicStats:
             if self.gaps is not None:
                 out.update(self.gaps.row())
         if self.recorded:
-            out.update(delivery_lag_ms=round(self.delivery_lag_ns * 1e-6, 3), take_lag_ms=round(self.take_lag_ns * 1e-6, 3))
+            out.update(delivery_lag_ms=round(self.delivery_lag_ns * 1e-6, 3),
+                       take_lag_ms=round(self.take_lag_ns * 1e-6, 3))
         return out
 
     def lag_warning(self, duration_s: float, qos_depth: int) -> str | None:
