@@ -1,9 +1,11 @@
-"""``soul-ao bag info|repair|view BAG``: what a bag holds (and whether it is damaged), repair of a damaged
-bag, and a companion MCAP that opens in the live view's Foxglove layout.
+"""``soul-ao bag info|repair|view|export BAG``: what a bag holds (and whether it is damaged, and the run it
+holds), repair of a damaged bag, a companion MCAP that opens in the live view's Foxglove layout, and an
+export to ESO's AO Telemetry format.
 
 ``info`` reads every chunk of the bag (checksums included): a damaged bag is listed as far as it can
 be read, each damaged part is described, and the command exits 2 with the advice to run ``repair``.
-``view`` writes the bag's frames as the live view serves them (:mod:`soul_ao.bag.view`).
+``view`` writes the bag's frames as the live view serves them (:mod:`soul_ao.bag.view`); ``export --aot``
+writes an AOT FITS file (:mod:`soul_ao.bag.aot`, needs ``aotpy``: ``pip install 'soul_ao[aot]'``).
 """
 
 from __future__ import annotations
@@ -11,9 +13,11 @@ from __future__ import annotations
 import argparse
 import sys
 
+from soul_ao.commands.common import add_config_arguments
 from soul_ao.errors import BagError
 
-HELP = ("bag tools: 'info BAG' (topics, counts, frame gaps, damage), "
+HELP = ("bag tools: 'info BAG' (topics, counts, frame gaps, damage, the run), "
+        "'export BAG --aot FILE.fits' (ESO's AO Telemetry format), "
         "'repair BAG' (recover what a killed writer or a corrupt block left, rebuild metadata.yaml), "
         "'view BAG' (an MCAP of the live view's channels, for config/foxglove_layout.json)")
 
@@ -36,6 +40,35 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     view.add_argument("--topics", type=lambda s: [t for t in s.split(",") if t],
                       help="topics to show, comma-separated (default the live view's)")
     view.add_argument("--histogram-bins", type=int, help="bins of the force histogram (default the live view's, 41)")
+    add_config_arguments(view)
+    export = sub.add_parser("export", help="export the loop telemetry to ESO's AO Telemetry format (FITS, aotpy): "
+                                           "WFS measurements, modal and actuator commands, geometry, loop parameters")
+    export.add_argument("bag", help="bag directory")
+    export.add_argument("--aot", metavar="FILE.fits", required=True, help="AOT FITS file to write (must not exist)")
+    export.add_argument("--namespace", default="/soul", help="the graph's namespace (default /soul)")
+    add_config_arguments(export)
+
+
+def print_run(bag: str, *, damaged: bool = False) -> None:
+    """The run the bag holds (its run record, :mod:`soul_ao.bag.run_info`), or that it records none."""
+    from soul_ao.bag.run_info import read_run
+
+    try:
+        run = read_run(bag)
+    except BagError as err:
+        print(f"run: unreadable ({err})")
+        return
+    if run is None and damaged:
+        print("run: not readable in a damaged bag (a killed recorder's last checkpoint of it is restored by "
+              "soul-ao bag repair)")
+        return
+    if run is None:
+        print("run: not recorded (a bag of an older soul_ao): analyze, compare, optimize and bag view take the "
+              "configuration given to them (--config/--set)")
+        return
+    print("run:")
+    for line in run.describe():
+        print(f"  {line}")
 
 
 def main(args: argparse.Namespace) -> int:
@@ -45,10 +78,17 @@ def main(args: argparse.Namespace) -> int:
         from soul_ao.bag.view import export_view
 
         export = export_view(args.bag, args.output, rate_hz=args.rate_hz, namespace=args.namespace,
-                             topics=args.topics, histogram_bins=args.histogram_bins)
+                             topics=args.topics, histogram_bins=args.histogram_bins, config_path=args.config,
+                             overrides=args.overrides)
         print("\n".join(export.describe()))
         print("  in Foxglove: Open local file(s) > this file, then Layouts > Import from file > "
               "config/foxglove_layout.json")
+        return 0
+    if args.bag_command == "export":
+        from soul_ao.bag.aot import export_aot
+
+        print("\n".join(export_aot(args.bag, args.aot, namespace=args.namespace, config_path=args.config,
+                                   overrides=args.overrides).describe()))
         return 0
     if args.bag_command == "repair":
         report = repair_bag(args.bag, keep_original=not args.no_backup)
@@ -76,11 +116,13 @@ def main(args: argparse.Namespace) -> int:
             if not args.no_frames and not check.damaged and t.type_name == FLOAT32_MULTI_ARRAY and t.message_count:
                 try:
                     s = read_arrays(args.bag, name)
-                    line += (f"  frames {s.frames[0]}..{s.frames[-1]}, missing {s.missing_frames.size}, "
-                             f"repeated {s.duplicate_frames.size}")
+                    line += (f"  frames {s.frames[0]}..{s.frames[-1]}"
+                             + (f" every {s.every}" if s.every > 1 else "")
+                             + f", missing {s.missing_frames.size}, repeated {s.duplicate_frames.size}")
                 except BagError as err:  # not the frame convention: say so, keep listing
                     line += f"  (no frame index: {err})"
             print(line)
+    print_run(args.bag, damaged=check.damaged)
     if check.damaged:
         print("damaged:")
         for line in check.describe_damage():

@@ -36,6 +36,10 @@ class ComposedRecorder:
         self.bus = bus
         self.node = Node(self.NODE_NAME)
         self.recorder = Recorder(options_from_node(self.node), self.node, local_topics=bus.published)
+        from soul_ao.nodes.recorder import REPORT_KEY
+        from soul_ao.nodes.recorder_run import RunCapture
+
+        self.recorder.run = RunCapture(self.node, self.recorder.report_rows, REPORT_KEY)   # the bag's run record
         self.timer: Any = None
         self.closed = False
 

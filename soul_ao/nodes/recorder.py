@@ -35,8 +35,13 @@ also a ROS parameter of the same name (``output``, ``include``, ``exclude``, ``m
   skipped with a warning naming topic and type.
 - At stop (SIGINT, SIGTERM, ``stop_after``) the bag is finished (summary, ``metadata.yaml``) and a
   report is printed per topic: messages recorded and, for frame-convention topics, frames published
-  (last - first + 1 of the frame index), missing and repeated frames. The report is also stored in
+  (last - first + 1 of the frame index), missing and repeated frames, and of the missing ones those never
+  published (the node skipped them) and those published but not recorded (data loss), told apart by
+  the writers' sequence numbers (:mod:`soul_ao.nodes.publication_gaps`). The report is also stored in
   ``metadata.yaml`` ``custom_data`` (key ``soul_ao.recorder.report``, YAML).
+- The run record (configuration, composition, calibration, every node's parameters at the start) is
+  written into the bag, with checkpoints of it and of the report every 2 s
+  (:mod:`soul_ao.nodes.recorder_run`, :mod:`soul_ao.bag.run_info`).
 - The node's parameter services are served by the same take loop (``soul-ao param get recorder
   output`` answers); the recorder's parameters are read-only (they are read once, at start).
 - When the process that started it dies (:mod:`soul_ao.nodes.parent_watch`), the recorder
@@ -68,6 +73,7 @@ from soul_ao.errors import BagError, SoulAOError
 from soul_ao.frame_messages import FrameTracker
 from soul_ao.nodes import exit_codes, scheduling
 from soul_ao.nodes.parent_watch import end_with_parent
+from soul_ao.nodes.publication_gaps import PublicationGaps
 
 SYSTEM_TOPICS = ("/rosout", "/parameter_events")
 #: Shortest time between two take rounds [s]: messages arriving meanwhile wait in the readers' queues
@@ -121,6 +127,7 @@ class TopicStats:
     frames: int = 0             #: frames in them (a telemetry batch holds several)
     bytes: int = 0
     tracker: FrameTracker | None = None
+    gaps: PublicationGaps | None = None     #: missing frames: never published, or lost (by sequence number)
     writer_depth: int = 0       #: the smallest history its publishers keep (messages; 0 = unknown)
     delivery_lag_ns: int = 0    #: longest publish -> DDS receipt in the recorder (the writers' history bridges it)
     take_lag_ns: int = 0        #: longest receipt -> take (the recorder's own queue, qos_depth deep, bridges it)
@@ -141,6 +148,8 @@ class TopicStats:
                 repeated=t.repeated,
                 out_of_order=t.out_of_order,
             )
+            if self.gaps is not None:
+                out.update(self.gaps.row())
         if self.recorded:
             out.update(delivery_lag_ms=round(self.delivery_lag_ns * 1e-6, 3),
                        take_lag_ms=round(self.take_lag_ns * 1e-6, 3))
@@ -183,7 +192,7 @@ class RecorderOptions:
 
 def format_report(rows: Sequence[dict[str, Any]]) -> str:
     """A plain-text table of the per-topic report."""
-    table = [("topic", "recorded", "frames", "published", "missing", "repeated", "type")]
+    table = [("topic", "recorded", "frames", "published", "missing", "repeated", "not_published", "lost", "type")]
     for r in rows:
         table.append(
             (
@@ -193,6 +202,8 @@ def format_report(rows: Sequence[dict[str, Any]]) -> str:
                 str(r.get("published", "n/a")),
                 str(r.get("missing", "n/a")),
                 str(r.get("repeated", "n/a")),
+                str(r.get("not_published", "n/a")),
+                str(r.get("lost", "n/a")),
                 r["type"],
             )
         )
@@ -292,6 +303,8 @@ class Recorder:
         self._started: float | None = None
         self._ended: float | None = None
         self.error: BaseException | None = None
+        #: the run record and its checkpoints (:mod:`soul_ao.nodes.recorder_run`), None: not written
+        self.run: Any = None
 
     # -- discovery -------------------------------------------------------------------------------
     def wanted(self, topic: str) -> bool:
@@ -343,6 +356,7 @@ class Recorder:
                                                  if i.qos_profile.history == HistoryPolicy.KEEP_LAST), default=0))
             if stats.type_name == schemas.FLOAT32_MULTI_ARRAY:
                 stats.tracker = FrameTracker(topic, infer_step=True)
+                stats.gaps = PublicationGaps()
             self.stats[topic] = stats
             if topic in self.local_topics:      # published in this process: handed over, not taken from DDS
                 self.log.info(f"recording {topic} ({type_name}, in process)")
@@ -387,12 +401,13 @@ class Recorder:
                 log_ns = info.get("received_timestamp") or time.time_ns()
                 pub_ns = info.get("source_timestamp") or log_ns
                 seq = int(info.get("publication_sequence_number") or 0) & 0xFFFFFFFF
-                self._note(stats, taken, (log_ns, topic, data, pub_ns, seq))
+                self._note(stats, taken, (log_ns, topic, data, pub_ns, seq), info)
 
     @staticmethod
     def _note(stats: TopicStats, taken: list[tuple[int, str, bytes, int, int]],
-              message: tuple[int, str, bytes, int, int]) -> None:
-        """Queue one message for writing and count it in its topic's report."""
+              message: tuple[int, str, bytes, int, int], info: dict[str, Any]) -> None:
+        """Queue one message for writing and count it in its topic's report (``info``: the rmw's, whose
+        writer GID and sequence number tell frames never published from frames lost)."""
         log_ns, _topic, data, pub_ns, _seq = message
         taken.append(message)
         stats.delivery_lag_ns = max(stats.delivery_lag_ns, log_ns - pub_ns)
@@ -405,6 +420,10 @@ class Recorder:
                 stats.frames += frames[1]
                 for frame in range(frames[0], frames[0] + frames[1]):
                     stats.tracker.observe(frame)
+                number = info.get("publication_sequence_number")
+                if stats.gaps is not None and number:     # the rmw numbers its messages
+                    writer = bytes((info.get("publisher_gid") or {}).get("data") or b"")
+                    stats.gaps.observe(writer, int(number), frames[0], frames[1], stats.tracker.step or 1)
 
     def records(self, topic: str) -> bool:
         """Whether ``topic`` (resolved) is being recorded (its first message will be)."""
@@ -417,7 +436,8 @@ class Recorder:
         if stats is None:
             return                      # not recorded (filtered), or published before discovery
         seq = self._local_seq[topic] = self._local_seq.get(topic, 0) + 1
-        self._note(stats, self._local_taken, (published_ns, topic, data, published_ns, seq))
+        self._note(stats, self._local_taken, (published_ns, topic, data, published_ns, seq),
+                   {"publication_sequence_number": seq, "publisher_gid": {"data": b"intra-process"}})
 
     def _write(self, taken: list[tuple[int, str, bytes, int, int]]) -> None:
         """Write what was taken, in receive order."""
@@ -483,6 +503,8 @@ class Recorder:
             topic, sub = by_pointer[pointer]
             self._take(topic, sub, taken)
         self._write(taken)
+        if self.run is not None:
+            self.run.tick(self.writer)
         for pointer in ws.get_ready_entities("service"):
             self._serve(services[pointer])
 
@@ -501,6 +523,8 @@ class Recorder:
         """Finish the bag (metadata.yaml with the report in custom_data); return the report rows."""
         rows = self.report_rows()
         self.writer.custom_data[REPORT_KEY] = yaml.safe_dump(rows, sort_keys=False)
+        if self.run is not None:
+            self.run.finish(self.writer)
         self.writer.close()
         return rows
 
@@ -510,12 +534,26 @@ def print_report(recorder: Recorder, rows: list[dict[str, Any]]) -> None:
     and where it came close to losing messages."""
     print(f"recorder: bag {recorder.output} closed", flush=True)
     print(format_report(rows), flush=True)
-    lost = [r["topic"] for r in rows if r.get("missing")]
-    if lost:
-        print(f"recorder: frames missing on {', '.join(lost)}", file=sys.stderr, flush=True)
+    print_losses(rows)
     for stats in recorder.stats.values():
         if (warning := stats.lag_warning(recorder.duration_s(), recorder.options.qos_depth)):
             print(warning, file=sys.stderr, flush=True)
+
+
+def print_losses(rows: Sequence[dict[str, Any]]) -> None:
+    """Say on stderr which frames were never published (not data loss) and which were lost (data loss)."""
+    def listing(key: str) -> str:
+        return ", ".join(f"{r['topic']} ({r[key]})" for r in rows if r.get(key))
+
+    if listing("lost"):
+        print(f"recorder: data loss: frames published but not recorded on {listing('lost')}", file=sys.stderr, flush=True)
+    if listing("not_published"):
+        print(f"recorder: frames never published (the nodes skipped them, e.g. behind in real time; the bag "
+              f"holds every frame published) on {listing('not_published')}", file=sys.stderr, flush=True)
+    unexplained = [r["topic"] for r in rows if r.get("missing") and "lost" not in r]
+    if unexplained:
+        print(f"recorder: frames missing (no sequence numbers to tell skipped from lost) on {', '.join(unexplained)}",
+              file=sys.stderr, flush=True)
 
 
 def build_arg_parser() -> argparse.ArgumentParser:
@@ -612,6 +650,8 @@ def main(args: Sequence[str] | None = None) -> int:
     try:
         node = Node("recorder", parameter_overrides=overrides)
         recorder = Recorder(options_from_node(node), node)
+        from soul_ao.nodes.recorder_run import RunCapture
+        recorder.run = RunCapture(node, recorder.report_rows, REPORT_KEY)
         print("recorder: scheduling: " + scheduling.apply_scheduling(
             recorder.options.rt_priority, scheduling.parse_cpus(recorder.options.cpus)), flush=True)
         signal.signal(signal.SIGINT, recorder.stop)
