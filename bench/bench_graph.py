@@ -101,13 +101,21 @@ def busy_processes(n: int):
 
 
 def recorder_losses(graph: LoopGraph) -> int:
-    """Frames published but not recorded, from the recorder's report in its log (-1: no report)."""
-    import re
-
-    log = graph.log("recorder")
-    if "published" not in log:
+    """Frames published but not recorded (the report's ``lost`` column, else ``missing``), from the
+    recorder's report in its log (-1: no report)."""
+    lines = graph.log("recorder").splitlines()
+    header = next((i for i, line in enumerate(lines) if line.startswith("topic ") and "published" in line), None)
+    if header is None:
         return -1
-    return sum(int(m) for m in re.findall(r"^/\S+\s+\d+\s+\d+\s+\d+\s+(\d+)\s", log, re.M))
+    columns = lines[header].split()
+    column = columns.index("lost") if "lost" in columns else columns.index("missing")
+    total = 0
+    for line in lines[header + 1:]:
+        fields = line.split()
+        if not line.startswith("/") or len(fields) < len(columns):
+            break
+        total += int(fields[column]) if fields[column].isdigit() else 0
+    return total
 
 
 def realtime(overrides: list[str], rate: float, duration_s: float, record: bool = False,
