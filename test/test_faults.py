@@ -309,8 +309,8 @@ def test_a_full_disk_stops_the_recorder_naming_its_file_the_loop_runs_on_and_the
     assert code == 1, out
     bag = the_bag(small_disk)
     assert re.search(r"^soul-ao up: recorder DIED \(exit code 2\); the loop goes on without it", out, re.M), out
-    # (the recorder's default output is relative to up's working directory)
-    assert f"cannot write to bags/{bag.name}/{bag.name}_0.mcap: No space left on device" in out, out
+    # (the file named in full: up gives the recorder the bag's absolute path)
+    assert re.search(rf"cannot write to \S*bags/{bag.name}/{bag.name}_0\.mcap: No space left on device", out), out
     assert "SILENT" not in out, out                              # (the loop nodes' finish is no silence)
     assert f"done: {n_frames} frames" in out                     # the loop ran to its end
     assert "the run went on without recorder, which died: exit code 1" in out
