@@ -21,7 +21,7 @@ import re
 import signal
 import subprocess
 import time
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -40,6 +40,8 @@ from test_up_cli import env, overrides, soul_ao  # noqa: E402,F401  (env: the mo
 OUTPUTS = {"turbulence_source": "turbulence_modes", "wfs_camera": "slopes", "controller": "modal_command",
            "asm": "actuator_positions"}
 LOOP_TOPICS = (*OUTPUTS.values(), "actuator_commands", "residual_modes", "strehl")
+#: What the controller publishes, of LOOP_TOPICS.
+CONTROLLER_TOPICS = tuple(t for t in LOOP_TOPICS if t in (OUTPUTS["controller"], "actuator_commands"))
 #: Real time here: slow enough for two loaded cores (the faults, not the speed, are under test).
 REALTIME = ("--pacing", "realtime", "--set", "loop.frame_rate_hz=200")
 LOCKSTEP = ("--pacing", "lockstep")
@@ -161,19 +163,29 @@ def events_in_bag(bag: Path) -> list[dict]:
             for _, _, raw in iter_raw(bag, [f"{NAMESPACE}/loop_events"])]
 
 
-def assert_bag_holds_every_frame(bag: Path, *, lockstep: bool) -> dict[str, dict]:
+def assert_bag_holds_every_frame(bag: Path, *, lockstep: bool, killed: Sequence[str] = ()) -> dict[str, dict]:
     """Lock-step: every loop topic from frame 0 without a hole; real time: every turbulence frame from 0
     (the source publishes each frame; the others may skip one whose input came late, and count it
-    missed). Always: the report says where each topic starts and ends, as the bag itself does."""
+    missed). Always: the report says where each topic starts and ends, as the bag itself does.
+    ``killed``: topics of a node SIGKILLed and respawned mid-run, which may lack the few frames it had
+    published and the recorder not yet received (a killed writer's messages in flight are gone): at
+    most :data:`IN_FLIGHT_FRAMES`, each counted missing in the report."""
     rows = report(bag)
     for topic in LOOP_TOPICS:
         row, frames = rows[topic], frames_in_bag(bag, topic)
         assert (row["first_frame"], row["last_frame"], row["frames"] - row["repeated"]) == \
             (int(frames[0]), int(frames[-1]), len(frames)), (topic, row)         # (a respawned node repeats some)
-        if lockstep or topic == "turbulence_modes":
+        if topic in killed:
+            holes = int(frames[-1]) + 1 - len(np.unique(frames))
+            assert row["first_frame"] == 0 and row["missing"] == holes <= IN_FLIGHT_FRAMES, (topic, row)
+        elif lockstep or topic == "turbulence_modes":
             assert row["first_frame"] == 0 and row["missing"] == 0, (topic, row)
             assert np.array_equal(frames, np.arange(frames[-1] + 1)), topic
     return rows
+
+
+#: Frames a SIGKILLed node may have published that its readers had not received (the loop delay + 1).
+IN_FLIGHT_FRAMES = 3
 
 
 # --- the launcher killed ------------------------------------------------------------------------
@@ -256,7 +268,7 @@ def test_respawn_restarts_a_killed_controller_from_zero_state_the_loop_closes_ag
     assert re.search(rf"^frame\s+\d+\s+{NAMESPACE}/controller: respawned: exit_code = -9; restart = 1", out, re.M), out
     assert f"done: {n_frames} frames" in out
     bag = the_bag(tmp_path)
-    rows = assert_bag_holds_every_frame(bag, lockstep=True)
+    rows = assert_bag_holds_every_frame(bag, lockstep=True, killed=CONTROLLER_TOPICS)
     assert all(rows[t]["last_frame"] == n_frames - 1 for t in LOOP_TOPICS if t != "actuator_positions"), rows
     events = [e for e in events_in_bag(bag) if e["node"] == f"{NAMESPACE}/controller"]
     assert [e["event"] for e in events] == ["started", "respawned", "started"], events

@@ -54,7 +54,8 @@ def alive(pid: int) -> bool:
     return True
 
 
-@pytest.mark.parametrize("compose, processes, record", [("none", 4, ()), ("two", 3, ("--record",))])
+# (two composed processes with --record: the recorder joins the turbulence source's process)
+@pytest.mark.parametrize("compose, processes, record", [("none", 4, ()), ("two", 2, ("--record",))])
 def test_up_runs_n_frames_and_leaves_nothing_running(env, tmp_path, compose, processes, record):
     """Composed too: up's finish check counts the loop nodes a composed process hosts (it once
     compared node names with ``turbulence_source+wfs_camera`` and printed the last frame forever,
