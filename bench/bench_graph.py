@@ -7,7 +7,8 @@ Usage: python bench/bench_graph.py [--duration 60] [--rates 500,750,1000,1250] [
 ``--rt-priority P`` runs the loop nodes SCHED_FIFO at P (the recorder 5 below); ``--hogs N`` starts N
 CPU-bound processes beside the graph for every run (what a busy machine does to it); ``--pacing
 paced`` runs the timed runs as the paced lock-step (frames behind their time are counted instead of
-missed ones); ``--compose`` puts the loop nodes in one or two processes.
+missed ones); ``--compose`` puts the loop nodes in one or two processes (the recorder, with
+``--record``, in the turbulence source's process).
 
 With ``--record`` the recorder runs in every graph (to a temporary bag). The in-process lock-step
 rate of the same configuration is measured first, in the same run, and every rate is also given
@@ -133,7 +134,7 @@ def realtime(overrides: list[str], rate: float, duration_s: float, record: bool 
                                                            keep_values=False) as monitor, \
             LoopGraph(overrides=ov, pacing=pacing, domain_id=domain, with_recorder=record,
                       node_parameters=recorder_parameters(record, tmp), rt_priority=rt_priority,
-                      composed=composed) as graph:
+                      composed=composed, recorder_composed=bool(composed)) as graph:
         wait_started(graph, monitor, topic="strehl")
         time.sleep(1.0)                                       # let start-up transients pass
         diag0 = {k: dict(v) for k, v in monitor.diagnostics.items()}
@@ -171,7 +172,8 @@ def lockstep(overrides: list[str], model: str, n_frames: int, record: bool = Fal
     domain = unique_domain_id(hash(model) % 50)
     with tempfile.TemporaryDirectory() as tmp, LoopMonitor(["slopes"], domain_id=domain, keep_values=False) as monitor, \
             LoopGraph(overrides=ov, domain_id=domain, max_frames=n_frames, with_recorder=record,
-                      node_parameters=recorder_parameters(record, tmp), composed=composed) as graph:
+                      node_parameters=recorder_parameters(record, tmp), composed=composed,
+                      recorder_composed=bool(composed)) as graph:
         wait_started(graph, monitor, 300)
         k0 = max(monitor.stamps["slopes"])
         graph.wait(3600, LOOP_NODES)
