@@ -103,6 +103,7 @@ def cpu_seconds(pid: int) -> float:
 
 @pytest.mark.skipif(not REALTIME_PERMITTED, reason="SCHED_FIFO is not permitted to this user here")
 @pytest.mark.parametrize("module,extra", [("soul_ao.nodes.wfs_camera", []),
+                                          # (paced: its frame clock ticks at the loop rate, 250 Hz here)
                                           ("soul_ao.nodes.turbulence_source", ["-p", "pacing:=paced"]),
                                           ("soul_ao.nodes.recorder", [])],
                          ids=["wfs_camera", "paced_turbulence_source", "recorder"])
@@ -110,7 +111,7 @@ def test_an_idle_node_at_realtime_priority_sleeps(cache_env, tmp_path, module, e
     """A node with nothing to do (no inputs, no readers) at SCHED_FIFO leaves its core: a busy-wait
     would take a whole core at real-time priority."""
     env = {**os.environ, **ros_environment(domain()), **SINGLE_THREAD_ENV, **cache_env}
-    overrides = "[" + ",".join(f"'{o}'" for o in SMALL) + "]"
+    overrides = "[" + ",".join(f"'{o}'" for o in (*SMALL, "loop.frame_rate_hz=250")) + "]"
     params = ["-p", f"overrides:={overrides}"] if "recorder" not in module else ["-p", f"output:={tmp_path / 'bag'}"]
     process = subprocess.Popen([sys.executable, "-m", module, "--ros-args", "-r", f"__ns:={NAMESPACE}idle",
                                 "-p", "rt_priority:=20", *params, *extra], env=env, stdout=subprocess.PIPE,

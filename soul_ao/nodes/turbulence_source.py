@@ -63,8 +63,6 @@ RECORDED_TOPICS = ("turbulence_opd", "turbulence_modes", "turbulence_variance", 
 IMAGE_TOPICS = ("mirror_opd", "wfs_frame")
 #: Names of the loop's own nodes (their readers are not an audience).
 LOOP_NODE_NAMES = ("turbulence_source", "wfs_camera", "controller", "asm")
-#: Paced: empty ticks of the frame clock after which its timer stops until a frame waits for its time.
-PACE_IDLE_TICKS = 3
 #: Seconds frame 0 may be held before the node says what it waits for (then again every as many).
 AUDIENCE_REPORT_S = 5.0
 
@@ -98,7 +96,6 @@ class TurbulenceSourceNode(LoopNode):
         self.t0: float | None = None
         #: paced: frames released more than one period after their wall-clock time
         self.behind = 0
-        self.idle_ticks = 0
         self.wait_for_subscribers = int(self.declare_parameter("wait_for_subscribers", 1).value)
         self.wait_for_recorder = bool(self.declare_parameter("wait_for_recorder", False).value)
         #: the topics the recorder records (``soul-ao up --include/--exclude``): what wait_for_recorder waits for
@@ -115,7 +112,6 @@ class TurbulenceSourceNode(LoopNode):
             self.timer = self.create_timer(self.frame_time_s, self.on_tick)
         elif self.pacing == "paced":                    # releases a frame whose inputs came before its time
             self.timer = self.create_timer(self.frame_time_s, self.on_pace_tick)
-            self.timer.cancel()                         # ticking only while a frame waits for its time
         if not self.audience_ready:
             self.audience_timer = self.create_timer(0.05, self.check_audience)
 
@@ -264,10 +260,7 @@ class TurbulenceSourceNode(LoopNode):
         whose wall-clock time has come."""
         while self.audience_ready and self.ready is not None and self.ready.frame <= self.positions_seen:
             if self.pacing == "paced" and not self.frame_time_reached(self.ready.frame):
-                if self.timer.is_canceled():            # the timer releases it at its time
-                    self.idle_ticks = 0
-                    self.timer.reset()
-                return
+                return                                  # the timer releases it at its time
             self.publish_ready()
 
     def frame_time_reached(self, frame: int) -> bool:
@@ -292,15 +285,7 @@ class TurbulenceSourceNode(LoopNode):
             until_next_s = (self.timer.time_until_next_call() or 0) * 1e-9
             tick = time.perf_counter() + min(until_next_s, self.frame_time_s) - self.frame_time_s
             self.t0 = tick - self.ready.frame * self.frame_time_s
-        done = self.frames_done
         self.release()
-        # Idle, or slower than the rate (every frame's time has passed when its inputs come), a 1 kHz
-        # timer would take a tenth of a core or more for nothing: it stops after a few empty ticks and
-        # is reset when a frame waits for its time again (its ticks then fall a period after the
-        # reset: that frame is up to a period late, never early).
-        self.idle_ticks = 0 if self.frames_done > done else self.idle_ticks + 1
-        if self.idle_ticks >= PACE_IDLE_TICKS:
-            self.timer.cancel()
 
     def on_tick(self) -> None:
         if self.ready is None or not self.audience_ready:
