@@ -173,7 +173,7 @@ def lockstep(overrides: list[str], model: str, n_frames: int, record: bool = Fal
     with tempfile.TemporaryDirectory() as tmp, LoopMonitor(["slopes"], domain_id=domain, keep_values=False) as monitor, \
             LoopGraph(overrides=ov, domain_id=domain, max_frames=n_frames, with_recorder=record,
                       node_parameters=recorder_parameters(record, tmp), composed=composed,
-                      recorder_composed=bool(composed), observers=1) as graph:     # (the monitor sees frame 0)
+                      recorder_composed=bool(composed)) as graph:
         wait_started(graph, monitor, 300)
         k0 = max(monitor.stamps["slopes"])
         graph.wait(3600, LOOP_NODES)
