@@ -1,9 +1,11 @@
 """Soak benchmark: the real-time graph with the recorder splitting its bag, for ``--minutes`` (issue 17 item 6).
 
-Usage: ``python bench/bench_soak.py --minutes 30 [--rate 250] [--max-bag-size BYTES] [--set key=value ...]``
+Usage: ``python bench/bench_soak.py --minutes 30 [--rate 250] [--max-bag-size BYTES] [--rt-priority P]
+[--set key=value ...]``
 
 Runs the four loop nodes (``--pacing realtime`` at ``--rate`` Hz, the default configuration unless
-``--set`` says otherwise) and the recorder with ``--max-bag-size`` (a new .mcap file at that size), for
+``--set`` says otherwise) and the recorder with ``--max-bag-size`` (a new .mcap file at that size), the loop nodes SCHED_FIFO at
+``--rt-priority`` (20, as ``soul-ao up --pacing realtime``; the recorder 5 below; 0: normal), for
 ``minutes * 60 * rate`` frames: the nodes stop by themselves at the last frame and publish their final
 diagnostics, so every count below is exact. It prints:
 
@@ -61,6 +63,7 @@ def main() -> int:
     p.add_argument("--rate", type=float, default=250.0, help="loop frame rate [Hz]")
     p.add_argument("--max-bag-size", type=int, default=200 * 1024 * 1024, help="split size [bytes]")
     p.add_argument("--sample-s", type=float, default=10.0, help="seconds between RSS samples")
+    p.add_argument("--rt-priority", type=int, default=20, help="SCHED_FIFO priority of the loop nodes (0: normal)")
     p.add_argument("--set", dest="overrides", action="append", default=[], help="configuration key=value")
     p.add_argument("--out", default=None,
                    help="folder for the bag and the node logs, kept (default: a temporary one, removed at the end)")
@@ -71,12 +74,14 @@ def main() -> int:
     bag = out / "bag"
     domain = unique_domain_id(900)
     print(f"soak: {args.minutes:g} min, {frames} frames at {args.rate:g} Hz, split at {args.max_bag_size} bytes, "
-          f"bag {bag}; {os.cpu_count()} CPUs; {subprocess.run(['uptime'], capture_output=True, text=True).stdout.strip()}",
+          f"bag {bag}; {'SCHED_FIFO ' + str(args.rt_priority) if args.rt_priority else 'normal priority'}; "
+          f"{os.cpu_count()} CPUs; {subprocess.run(['uptime'], capture_output=True, text=True).stdout.strip()}",
           flush=True)
     samples: dict[str, list[tuple[float, float]]] = {}
     monitor = LoopMonitor((), namespace="/soul", domain_id=domain, keep_values=False)
     graph = LoopGraph(overrides=[f"loop.frame_rate_hz={args.rate:g}", *args.overrides], pacing="realtime",
                       domain_id=domain, with_recorder=True, max_frames=frames, log_dir=out / "logs",
+                      rt_priority=args.rt_priority,
                       node_parameters={"recorder": {"output": str(bag), "max_bag_size": args.max_bag_size}})
     try:
         graph.start()
