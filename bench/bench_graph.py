@@ -170,16 +170,19 @@ def lockstep(overrides: list[str], model: str, n_frames: int, record: bool = Fal
     config = load_config(None, ov)
     SoulSystem.build(config)
     domain = unique_domain_id(hash(model) % 50)
-    with tempfile.TemporaryDirectory() as tmp, LoopMonitor(["slopes"], domain_id=domain, keep_values=False) as monitor, \
+    # The monitor counts the frames on the source's turbulence_modes, and the source holds frame 0 until
+    # the monitor reads them (observers=1): a recorder composed beside the source reads without a DDS
+    # reader, so without the monitor in the audience the loop could start, and end, before it matched.
+    with tempfile.TemporaryDirectory() as tmp, LoopMonitor(["turbulence_modes"], domain_id=domain, keep_values=False) as monitor, \
             LoopGraph(overrides=ov, domain_id=domain, max_frames=n_frames, with_recorder=record,
                       node_parameters=recorder_parameters(record, tmp), composed=composed,
-                      recorder_composed=bool(composed)) as graph:
-        wait_started(graph, monitor, 300)
-        k0 = max(monitor.stamps["slopes"])
+                      recorder_composed=bool(composed), observers=1) as graph:
+        wait_started(graph, monitor, 300, topic="turbulence_modes")
+        k0 = max(monitor.stamps["turbulence_modes"])
         graph.wait(3600, LOOP_NODES)
-        k1 = max(monitor.stamps["slopes"])
-        t1 = max(s[1] for s in monitor.stamps["slopes"].values()) * 1e-9
-        t_first = monitor.stamps["slopes"][k0][1] * 1e-9
+        k1 = max(monitor.stamps["turbulence_modes"])
+        t1 = max(s[1] for s in monitor.stamps["turbulence_modes"].values()) * 1e-9
+        t_first = monitor.stamps["turbulence_modes"][k0][1] * 1e-9
     fps = (k1 - k0) / max(t1 - t_first, 1e-9)
     return {"model": model, "frames": k1 - k0, "fps": fps, "realtime_factor": fps / config.loop.frame_rate_hz}
 

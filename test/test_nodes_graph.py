@@ -98,6 +98,32 @@ def test_composed_loop_nodes_are_bit_identical_to_the_in_process_loop(cache_env,
         np.testing.assert_array_equal(run[topic], reference[topic], err_msg=topic)
 
 
+def test_waiting_for_the_loop_nodes_waits_for_the_processes_that_host_them():
+    """``wait(t, LOOP_NODES)`` of a composed graph waits for its processes (named ``a+b``), not for
+    processes named as the loop nodes, which it has none of (it used to return at once)."""
+    from soul_ao.nodes.graph import LOOP_NODES
+
+    graph = LoopGraph(overrides=SMALL, composed=[("turbulence_source", "wfs_camera"), ("controller", "asm")],
+                      with_recorder=True, recorder_composed=True)
+    assert [n.hosted for n in graph.nodes] == [("turbulence_source", "wfs_camera", "recorder"), ("controller", "asm")]
+    sleepers = []
+    try:
+        for node in graph.nodes:                  # stand-ins for the node processes: real processes
+            node.process = subprocess.Popen(["sleep", "30"])
+            sleepers.append(node.process)
+        assert not graph.wait(0.3, LOOP_NODES)
+        assert graph._running(["asm"]) == ["controller+asm"]
+        sleepers[0].kill()
+        sleepers[0].wait(5)
+        assert graph._running(LOOP_NODES) == ["controller+asm"]
+        sleepers[1].kill()
+        assert graph.wait(5, LOOP_NODES)
+    finally:
+        for p in sleepers:
+            p.kill()
+            p.wait(5)
+
+
 @pytest.mark.parametrize("composed,recorder_composed", [
     ([("turbulence_source", "wfs_camera"), ("controller", "asm")], False),
     ([("turbulence_source", "wfs_camera"), ("controller", "asm")], True),

@@ -308,7 +308,9 @@ class LoopGraph:
         return not self._running(nodes)
 
     def _running(self, nodes: Sequence[str] | None) -> list[str]:
-        return [n for n in self.running() if nodes is None or n in nodes]
+        """The running processes among ``nodes`` (all if None); a composed process counts for the nodes it hosts."""
+        return [n.name for n in self.nodes if n.process is not None and n.returncode() is None
+                and (nodes is None or n.name in nodes or set(n.hosted) & set(nodes))]
 
     def log(self, name: str) -> str:
         node = self.node(name)
