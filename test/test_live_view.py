@@ -73,7 +73,7 @@ def test_three_topics_arrive_decimated_with_the_loop_s_frames(live):
     client.subscribe(wanted)
     t0 = time.monotonic()
     # the three topics of the issue; the force histogram is checked below on what came (a clean-clone
-    # CI run once got none of it in 30 s while the others flowed: cause not found yet, see the README)
+    # CI run once got none of it in 30 s while the others flowed: cause not found yet, see docs/live_view.md)
     three = wanted[:3]
     assert client.wait(lambda: all(len(client.messages.get(t, [])) >= 8 for t in three), 30), \
         {t: len(client.messages.get(t, [])) for t in wanted}

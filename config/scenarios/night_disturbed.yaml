@@ -9,12 +9,12 @@ config:
   wfs: {model: fast}                # the linear pyramid model, with the optical-gain loss below
   disturbances:
     optical_gain: {enabled: true}   # argued: a real pyramid loses sensitivity with the residual; the model is calibrated
-                                    #   on the diffractive pyramid (README, Disturbances: g ~0.6-0.7 at 100 nm rms)
+                                    #   on the diffractive pyramid (docs/paper.md, Disturbances: g ~0.6-0.7 at 100 nm)
     misregistration: {shift_x_subap: 0.25}   # assumed, as table1.yaml: a residual WFS-to-ASM alignment error of a
                                     #   quarter sub-aperture (the loop stays stable: smallest eigenvalue 0.92 at 300 modes,
-                                    #   README); no measured SOUL value found
+                                    #   docs/paper.md); no measured SOUL value found
     vibrations:                     # assumed: LBT's vibrations are wind-excited, mainly piston/tip/tilt, above 10 Hz
-                                    #   (Boehm et al., SPIE 2016, README); no published LBT tip-tilt spectrum was found, so
+                                    #   (Boehm et al., SPIE 2016, docs/paper.md); no published LBT tip-tilt spectrum was found, so
                                     #   one lightly damped line per axis at 13 Hz (above 10 Hz, inside the 1 kHz loop's
                                     #   band) of 15 nm rms OPD each, ~1.5 mas of tilt on 8.4 m (4 x 15 nm / D)
       - {mode: 1, frequency_hz: 13.0, amplitude_nm: 15.0, damping: 0.02}

@@ -12,7 +12,7 @@ config:
     ncpa: {rms_nm: 140.0}            # FITTED, not argued: a static error the loop copies into the science path (wrong
                                      #   reference slopes); without it every column's SR implies 185-237 nm beyond ours,
                                      #   whatever R, seeing, modes or rate; one number for all columns, chosen from a scan
-                                     #   of 0 / 100 / 140 / 200 nm against the whole table (README)
+                                     #   of 0 / 100 / 140 / 200 nm against the whole table (docs/paper.md)
 frames: 3000                         # per column (6 s at 500 Hz, 12 s at 250 Hz)
 discard: 1000                        # the bootstrap, left out of SR and forces
 goal_sr_points: 10                   # issue 9: SR within 10 points of the paper's

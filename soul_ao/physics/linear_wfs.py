@@ -5,7 +5,7 @@ basis, ``D`` the pyramid's push-pull interaction matrix on those modes, ``n`` wh
 whose per-slope variance comes from the pyramid's eqs. (1)-(3) at the configured flux. The modes beyond
 the controlled ones are sensed too and, being uncontrolled, carry the aliasing into the controlled
 modes' measurements. What it leaves out, against the diffractive model (measured in
-``bench/bench_wfs_fidelity.py`` and the README): the pyramid's non-linearity (optical gain loss at
+``test/test_calibration.py`` and docs/physics.md): the pyramid's non-linearity (optical gain loss at
 large residuals; ``disturbances.optical_gain`` adds a calibrated model of it,
 :mod:`soul_ao.physics.optical_gain`), aliasing of the turbulence beyond the mirror's modes, and photon
 noise that depends on the residual (the noise is that of a flat wavefront).
