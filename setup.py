@@ -50,12 +50,13 @@ exec "$exe" "$@"
 
 
 def _data_files() -> list[tuple[str, list[str]]]:
-    """Files installed under the prefix: ament index marker, manifest, configuration, msg_defs."""
+    """Files installed under the prefix: ament index marker, manifest, configuration, launch files, msg_defs."""
     files: list[tuple[str, list[str]]] = [
         ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
         (f"share/{PACKAGE}", ["package.xml"]),
         (f"share/{PACKAGE}/config", sorted(glob("config/*.yaml") + glob("config/*.json"))),
         (f"share/{PACKAGE}/config/scenarios", sorted(glob("config/scenarios/*.yaml"))),
+        (f"share/{PACKAGE}/launch", sorted(glob("launch/*.launch.py"))),   # ros2 launch soul_ao <file>
     ]
     # msg_defs/** keeps its sub-folder structure under share/soul_ao/msg_defs.
     by_dir: dict[str, list[str]] = {}

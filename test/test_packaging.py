@@ -30,7 +30,7 @@ from soul_ao.nodes.ros_env import (
 REPO = Path(__file__).resolve().parents[1]
 NODES = ["turbulence_source", "wfs_camera", "controller", "asm", "recorder", "player", "live_view"]
 #: What a colcon build of the package needs from the source tree.
-SOURCES = ["package.xml", "setup.py", "setup.cfg", "resource", "soul_ao", "config", "msg_defs"]
+SOURCES = ["package.xml", "setup.py", "setup.cfg", "resource", "soul_ao", "config", "launch", "msg_defs"]
 
 
 def _colcon() -> str | None:

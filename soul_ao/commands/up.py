@@ -35,6 +35,7 @@ from soul_ao.commands.common import add_config_arguments, config_from_args
 from soul_ao.commands.up_recording import add_recording_arguments, bag_line, recording_parameters, recording_plan, \
     recording_size
 from soul_ao.commands.up_faults import FaultHandler
+from soul_ao.commands.up_graph import COMPOSITIONS, REALTIME_DEFAULT_PRIORITY, loop_graph, rt_priority
 from soul_ao.nodes import exit_codes, scheduling
 from soul_ao.nodes.pacing import DEFAULT_PACING, PACING_MODES
 
@@ -59,16 +60,6 @@ pacing (default paced):
   realtime  a timer at the rate, as SOUL's RTC: what comes too late is missed; runs SCHED_FIFO
             (--rt-priority 20) by default
 """
-
-#: SCHED_FIFO priority of the loop under --pacing realtime when --rt-priority is not given (the
-#: physics depends on every deadline: a real RTC's loop threads run real-time). Lock-step pacings
-#: default to normal scheduling: their physics never depends on the machine, and at real-time
-#: priority a lock-step loop running flat out would leave the machine only the kernel's 5 %.
-REALTIME_DEFAULT_PRIORITY = 20
-
-#: --compose: how the loop nodes share processes (ROS 2 composition, see soul_ao.nodes.composed).
-COMPOSITIONS: dict[str, Any] = {"none": False, "two": [("turbulence_source", "wfs_camera"), ("controller", "asm")],
-                                "one": True}
 
 #: Real time not held: (missed + late) above this fraction of the frames over the window.
 OVERLOAD_FRACTION = 1e-3
@@ -435,14 +426,13 @@ def summary_lines(*, how: str, frames: int | None, seconds: float, rate_asked_hz
 
 # --- the command ---------------------------------------------------------------------------------
 def main(args: argparse.Namespace) -> int:
-    from soul_ao.nodes.graph import LOOP_NODES, LoopGraph, LoopMonitor
+    from soul_ao.nodes.graph import LOOP_NODES, LoopMonitor
     from soul_ao.system import SoulSystem
 
     if args.frames < 0:
         print("soul-ao up: error: --frames must be >= 0", file=sys.stderr)
         return 2
-    if args.rt_priority is None:
-        args.rt_priority = REALTIME_DEFAULT_PRIORITY if args.pacing == "realtime" else scheduling.NORMAL
+    args.rt_priority = rt_priority(args)
     groups = COMPOSITIONS[args.compose]
     groups = [LOOP_NODES] if groups is True else list(groups or [])
     processes = [*LOOP_NODES, *("+".join(g) for g in groups), *(["recorder"] if args.record else [])]
@@ -491,15 +481,7 @@ def main(args: argparse.Namespace) -> int:
         raise _Stop(signal.Signals(signum).name)
 
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
-    graph = LoopGraph(args.config, args.overrides, namespace=args.namespace, pacing=args.pacing,
-                      rt_priority=args.rt_priority, cpus=affinity,
-                      recorder_composed=args.compose != "none",
-                      domain_id=args.domain_id, with_recorder=args.record, max_frames=args.frames,
-                      composed=COMPOSITIONS[args.compose], node_parameters=node_parameters)
-    if args.without:
-        graph.nodes = [n for n in graph.nodes if n.name != args.without]
-    if args.view:
-        graph.add_node("live_view", parameters=view_parameters(args))
+    graph = loop_graph(args, affinity, node_parameters)
     monitor = gateway = faults = None
     status = 0
     started = time.monotonic()

@@ -219,21 +219,36 @@ class LoopGraph:
                 "--ros-args", "-r", f"__ns:={self.namespace}",
                 "--params-file", str(self._params_file), *self.extra_ros_args]
 
-    def _write_parameters(self) -> None:
+    def common_parameters(self) -> dict[str, Any]:
+        """The parameters every node of the graph gets (``/**`` in the parameter file)."""
         common: dict[str, Any] = {"config_file": self.config_path, "pacing": self.pacing,
                                   "max_frames": self.max_frames}
         if self.overrides:                     # an empty YAML list has no type for rcl: leave it out
             common["overrides"] = self.overrides
-        data: dict[str, Any] = {"/**": {"ros__parameters": common}}
+        return common
+
+    def parameters_document(self) -> dict[str, Any]:
+        """The parameter file's content: the common parameters for ``/**``, then each node's own
+        under its full name (which rcl applies over the common ones)."""
+        data: dict[str, Any] = {"/**": {"ros__parameters": self.common_parameters()}}
         if any(n.name == "recorder" or "recorder" in n.hosted for n in self.nodes):   # into the bag's run record
             processes = [n.name for n in self.nodes if n.name in LOOP_NODES or n.hosted]
             self.parameters.setdefault("recorder", {}).setdefault("run_composition", ", ".join(processes))
         for name, parameters in self.parameters.items():
             if parameters:
                 data[f"{self.namespace}/{name}"] = {"ros__parameters": parameters}
+        return data
+
+    def node_parameters(self, name: str) -> dict[str, Any]:
+        """Every parameter the parameter file gives the ROS node ``name``: the common ones with its own over them."""
+        document = self.parameters_document()
+        own = document.get(f"{self.namespace}/{name}", {}).get("ros__parameters", {})
+        return {**document["/**"]["ros__parameters"], **own}
+
+    def _write_parameters(self) -> None:
         assert self.log_dir is not None
         self._params_file = self.log_dir / "graph_parameters.yaml"
-        self._params_file.write_text(yaml.safe_dump(data, sort_keys=False))
+        self._params_file.write_text(yaml.safe_dump(self.parameters_document(), sort_keys=False))
 
     def _spawn(self, node: NodeProcess) -> None:
         assert self.log_dir is not None
