@@ -20,6 +20,7 @@ from typing import Any
 EXPECTED_SKIPS = {
     r"Foxglove's JS client is not installed": "Node.js and `npm ci` are not part of the pip install",
     r"no `ip` command|network namespaces cannot be made here": "two network namespaces need iproute2 and root",
+    r"launch_ros is not on PyPI": "launch and launch_ros are built from their sources (docs/launch.md), not pip-installed",
     r"no /dev/full": "the disk-full test needs the /dev/full device",
     r"no /dev/shm": "Fast DDS shared memory needs /dev/shm",
     r"only \d+ node exits recorded": "a run of part of test_nodes_graph.py (-k): its summary test has nothing to judge",

@@ -29,6 +29,8 @@ from soul_ao.nodes.ros_env import (
 
 REPO = Path(__file__).resolve().parents[1]
 NODES = ["turbulence_source", "wfs_camera", "controller", "asm", "recorder", "player", "live_view"]
+#: The launch file, installed where `ros2 launch soul_ao loop.launch.py` looks (share/soul_ao/launch).
+LAUNCH_FILE = "loop.launch.py"
 #: What a colcon build of the package needs from the source tree.
 SOURCES = ["package.xml", "setup.py", "setup.cfg", "resource", "soul_ao", "config", "launch", "msg_defs"]
 
@@ -99,6 +101,7 @@ def test_colcon_build_installs_nodes_where_ros2_run_looks(tmp_path, symlink):
     assert names == sorted([*NODES, "soul-ao"])
     assert (prefix / "share" / "soul_ao" / "package.xml").is_file()
     assert (prefix / "share" / "soul_ao" / "config").is_dir()
+    assert (prefix / "share" / "soul_ao" / "launch" / LAUNCH_FILE).is_file()
     with pytest.raises(RosLookupError, match="no executable 'ros2'"):
         find_executable("soul_ao", "ros2", search_path=search_path)
 
@@ -120,6 +123,24 @@ def test_pip_install_gives_ros2_run_layout_in_the_prefix():
         assert os.access(target, os.X_OK)
     assert os.access(prefix / "bin" / "soul-ao", os.X_OK)  # the CLI is on PATH
     assert (prefix / "share" / "soul_ao" / "package.xml").is_file()
+    assert (prefix / "share" / "soul_ao" / "launch" / LAUNCH_FILE).read_bytes() == (REPO / "launch" / LAUNCH_FILE).read_bytes()
+
+
+def test_the_wheel_installs_the_launch_file_where_ros2_launch_looks(tmp_path):
+    """The wheel (what ``pip install`` installs) carries ``loop.launch.py`` in its data scheme, for
+    ``<prefix>/share/soul_ao/launch``, where ``ros2 launch soul_ao`` finds it."""
+    import zipfile
+
+    pkg = _copy_sources(tmp_path)
+    built = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w", str(tmp_path / "dist"),
+                            str(pkg)], capture_output=True, text=True, timeout=300)
+    assert built.returncode == 0, built.stdout + built.stderr
+    [wheel] = (tmp_path / "dist").glob("soul_ao-*.whl")
+    with zipfile.ZipFile(wheel) as archive:
+        names = archive.namelist()
+        [launch] = [n for n in names if "/share/soul_ao/launch/" in n]
+        assert launch == f"soul_ao-0.1.0.data/data/share/soul_ao/launch/{LAUNCH_FILE}", names
+        assert archive.read(launch) == (REPO / "launch" / LAUNCH_FILE).read_bytes()
 
 
 @pytest.mark.skipif(not _installed_in_this_prefix(), reason="soul_ao is not pip-installed in this environment")
