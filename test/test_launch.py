@@ -105,6 +105,7 @@ def test_ros2_run_starts_the_module_up_runs_for_each_launched_node():
     ({"record": "yes"}, "record:=yes: true or false"),
     ({"frames": "ten"}, "invalid int value: 'ten'"),
     ({"gain": "0.5"}, "unknown launch argument(s) ['gain']"),
+    ({"observers": "one"}, "observers:=one: a number of subscribers"),
 ])
 def test_a_launch_argument_up_refuses_is_refused_with_its_name(values, message):
     with pytest.raises(ValueError) as refused:

@@ -126,6 +126,7 @@ def launched_nodes(values: Mapping[str, str]) -> list[LaunchedNode]:
 
     Raises:
         ValueError: a launch argument ``up`` refuses (its parser's message), or a bag that exists.
+        SchedulingError: an rt_priority outside 0..99.
     """
     from soul_ao.commands.up import add_arguments
     from soul_ao.commands.up_recording import recording_parameters, recording_plan
@@ -142,7 +143,11 @@ def launched_nodes(values: Mapping[str, str]) -> list[LaunchedNode]:
     scheduling.check_priority(args.rt_priority)
     recording = recording_plan(args)
     parameters = recording_parameters(recording, args.namespace) if recording is not None else {}
-    observers = int(values.get(OBSERVERS_ARGUMENT) or 0)
+    try:
+        observers = int(values.get(OBSERVERS_ARGUMENT) or 0)
+    except ValueError:
+        raise ValueError(f"launch argument {OBSERVERS_ARGUMENT}:={values[OBSERVERS_ARGUMENT]}: "
+                         "a number of subscribers") from None
     graph = loop_graph(args, {}, parameters, observers=observers)
     return [LaunchedNode(executable=node.name, namespace=graph.namespace, parameters=graph.node_parameters(node.name),
                          env=dict(SINGLE_THREAD_ENV)) for node in graph.nodes]
