@@ -123,7 +123,8 @@ def test_pip_install_gives_ros2_run_layout_in_the_prefix():
         assert os.access(target, os.X_OK)
     assert os.access(prefix / "bin" / "soul-ao", os.X_OK)  # the CLI is on PATH
     assert (prefix / "share" / "soul_ao" / "package.xml").is_file()
-    assert (prefix / "share" / "soul_ao" / "launch" / LAUNCH_FILE).read_bytes() == (REPO / "launch" / LAUNCH_FILE).read_bytes()
+    installed = prefix / "share" / "soul_ao" / "launch" / LAUNCH_FILE
+    assert installed.read_bytes() == (REPO / "launch" / LAUNCH_FILE).read_bytes()
 
 
 def test_the_wheel_installs_the_launch_file_where_ros2_launch_looks(tmp_path):
