@@ -19,7 +19,8 @@
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-scipy</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
-  <!-- launch/loop.launch.py: ros2 launch soul_ao loop.launch.py -->
+  <!-- launch/loop.launch.py (ros2 launch soul_ao loop.launch.py) only: a ROS 2 distribution brings them; they
+       are not on PyPI, so setup.py does not require them and the rest of soul_ao runs without them -->
   <exec_depend>launch</exec_depend>
   <exec_depend>launch_ros</exec_depend>
 
