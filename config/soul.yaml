@@ -65,7 +65,7 @@ safety:                          # the RTC's divergence guard: open the loop and
 
 telemetry:                       # topics only the recorder and observers read (not the loop)
   batch_frames: 50               # residual_modes, strehl, modal_measurement, modal_command, actuator_forces: N frames a message
-  image_every_frames: 10         # mirror_opd and wfs_frame every N frames (0 = never); turbulence_opd goes every frame (the WFS reads it)
+  image_every_frames: 10         # mirror_opd and wfs_frame every N frames (0 = never); turbulence_opd goes every frame when the WFS reads it (diffractive models), every N frames with the fast model
 
 science:
   band: H                        # H (1650 nm) | J (1250 nm) | FeII (1644 nm)

@@ -171,6 +171,13 @@ def test_player_help_prints_options_with_defaults():
     assert "--rate" in done.stdout and "(default: 1.0)" in done.stdout and "Topics:" in done.stdout
 
 
+def test_composed_help_names_the_nodes_it_composes_without_starting_ros():
+    done = subprocess.run([sys.executable, "-m", "soul_ao.nodes.composed", "--help"], capture_output=True, text=True,
+                          timeout=60, cwd=REPO, env={**os.environ, "ROS_DOMAIN_ID": "9999"})
+    assert done.returncode == 0, done.stderr
+    assert all(name in done.stdout for name in ("turbulence_source", "wfs_camera", "controller", "asm", "recorder"))
+
+
 # --- namespace, topics, diagnostics QoS ------------------------------------------------------------
 def test_plain_node_sits_in_soul_remap_wins_and_diagnostics_match_the_loop_qos(cache_env):
     rclpy = pytest.importorskip("rclpy")

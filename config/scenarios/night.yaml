@@ -14,7 +14,7 @@ runs:                               # label -> overrides over config; the first 
 exclude: "turbulence_opd"           # topics not recorded (regular expression): the 80x80 OPD of every frame
 nperseg: 256                        # [frames] Welch segment of the PSDs
 paper: {strehl: 0.70, power_reduction_percent: 45}
-goal_power_reduction_percent: 30    # issue 9's goal for the emulator
+goal_power_reduction_percent: 30    # the goal set for the emulator: power down by at least this much
 short:                              # CI: ~5 s
   frames: 700
   discard: 200

@@ -1,4 +1,4 @@
-# The night test (night.yaml) with the disturbances a real loop has (issue 9 §1), the same for both runs:
+# The night test (night.yaml) with the disturbances a real loop has, the same for both runs:
 # P.I. against L.I., same seed. Read by soul_ao/scenarios/night_disturbed.py (the night runner).
 # The seeing stays night.yaml's 1.5" (chosen for SR ~0.70 with the ideal loop); nothing here is tuned to a result.
 description: "Sec. 4 night test with disturbances (mis-registration, tip/tilt vibrations, optical gain): P.I. vs L.I. force power"

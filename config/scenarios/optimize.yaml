@@ -12,7 +12,7 @@ frames: 18000                             # per run: 60 s of loop at 300 Hz, PSD
 discard: 600                              # frames left out of every statistic (the loop's bootstrap)
 exclude: "turbulence_opd|mirror_opd|slopes|actuator_commands|actuator_positions|turbulence_modes|wfs_frame"
 optimize: ["--nperseg", "1024"]           # soul-ao optimize options (Welch segment [frames])
-goal_percent: 20                          # issue 9: measured improvement within 20 % of the predicted one
+goal_percent: 20                          # goal: the measured improvement within 20 % of the predicted one
 short:                                    # CI: two runs of 4000 frames (~15 s)
   frames: 4000
   discard: 400

@@ -12,7 +12,7 @@ config:
                                      # no static error: the fitted 140 nm is the labelled variant table1_fitted_ncpa.yaml
 frames: 3000                         # per column (6 s at 500 Hz, 12 s at 250 Hz)
 discard: 1000                        # the bootstrap, left out of SR and forces
-goal_sr_points: 10                   # issue 9: SR within 10 points of the paper's
+goal_sr_points: 10                   # goal: SR within 10 points of the paper's
 record: false                        # true: each column into bags/<number>_<label> (~50 MB a column of 3000 frames)
 exclude: "turbulence_opd|mirror_opd|slopes"   # topics not recorded: the 80x80 maps (flat in the daytime test), the slopes
 columns:                             # the paper's columns as printed (the L.I. of 5-6 and 7-8 ran at R = 13.8)

@@ -35,6 +35,9 @@ LOOP_NODE_CLASSES = {c.NODE_NAME: c for c in (TurbulenceSourceNode, WfsCameraNod
 def main(args: list[str] | None = None) -> int:
     argv = list(sys.argv if args is None else args)
     ros_at = argv.index("--ros-args") if "--ros-args" in argv else len(argv)
+    if {"-h", "--help"} & set(argv[1:ros_at]):
+        print(__doc__)
+        return 0
     names = argv[1:ros_at] or list(LOOP_NODE_CLASSES)
     with_recorder = RECORDER in names
     names = [n for n in names if n != RECORDER]

@@ -13,7 +13,7 @@
 The report gives per mode group (SOUL's 30/70/100/300 over the controlled modes) and in total the
 mean-square true residual (nm^2, frames from ``discard`` on) of both runs, the change the optimiser
 predicted (its model of the recorded gains against its optimum) and the change measured, in nm^2 and
-in percent; whether the measured improvement is within ``goal_percent`` (issue 9: 20 %) of the
+in percent; whether the measured improvement is within ``goal_percent`` (default 20 %) of the
 predicted one; the fits of the optimised forgetting factors to the paper's three forms beside the
 paper's coefficients; and the optimiser's own printout.
 
@@ -145,7 +145,7 @@ def run(spec: dict, output_dir: Path) -> str:
               f"({total.percent(total.predicted_change_nm2, total.predicted_start_nm2):+.1f} %), measured "
               f"{total.measured_change_nm2:+.4g} nm^2 "
               f"({total.percent(total.measured_change_nm2, total.measured_start_nm2):+.1f} %): the measured improvement "
-              f"is {total.mismatch_percent:.1f} % off the predicted one; goal (issue 9) within {goal:g} %: "
+              f"is {total.mismatch_percent:.1f} % off the predicted one; goal within {goal:g} %: "
               f"**{verdict}**." + ("" if improved else " (no improvement measured or predicted)"), "",
               f"Runs: start SR {c.science.band} {fmt(start.summary.long_exposure_strehl, '.3f')}, residual rms "
               f"{fmt(start.summary.residual_rms_nm, '.1f')} nm; optimised SR "

@@ -12,7 +12,7 @@ P.I.'s SR, and the SR differences to the paper's.
 Keys besides ``description``/``config``/``short``: ``frames``, ``discard``, ``columns`` (a list of
 ``{label, profile, magnitude_r, seeing_arcsec, n_controlled, frame_rate_hz, paper_sr}``, P.I. then
 L.I. for each pair; ``paper_sr`` null where the paper's P.I. did not close), ``only`` (column
-numbers, 1-based, to run; all if absent), ``goal_sr_points`` (issue 9's tolerance), ``record``
+numbers, 1-based, to run; all if absent), ``goal_sr_points`` (the tolerance, default 10), ``record``
 (true: each column recorded into ``bags/<number>_<label>``) and ``exclude`` (topics not recorded,
 regular expression).
 """
@@ -173,7 +173,7 @@ def run(spec: dict, output_dir: Path) -> str:
                      f"{_sr(s.long_exposure_strehl if r.opened is None else None)} | {s.residual_rms_nm:.0f} | "
                      f"{s.force_rms_n * 1e3:.0f} / {r.peak_force_n * 1e3:.0f} | "
                      f"{r.bootstrap_peak_force_n * 1e3:.0f} | {state} |")
-    lines += ["", "## Pairs and goals (issue 9)", ""]
+    lines += ["", "## Pairs and goals", ""]
     for pi in range(1, len(columns), 2):
         if pi not in results or pi + 1 not in results:
             continue
