@@ -403,12 +403,19 @@ def misregistered_positions_to_modes(basis: ModalBasis, seen_asm: AdaptiveSecond
     return np.ascontiguousarray(basis.modes_to_commands.T @ cross, dtype=np.float32)
 
 
+def controller_gains(config: SoulConfig, n_modes: int, profile: str | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Per-mode (g, f) over ``n_modes`` of the configuration's controller profile (or ``profile``): the
+    named profile at ``controller.gain``, but ``soul_groups``, which sets its own gains."""
+    name = profile or config.controller.profile
+    if name == "soul_groups":
+        return make_profile(name, n_modes)
+    return make_profile(name, n_modes, gain=config.controller.gain)
+
+
 def make_controller(config: SoulConfig, basis: ModalBasis, interaction: np.ndarray) -> ModalController:
     """SOUL's RTC on the configured profile; B inverts the first n_controlled modes of D."""
-    c = config.controller
-    n = c.n_controlled
-    gain, forgetting = make_profile(c.profile, n, gain=c.gain) if c.profile not in ("soul_groups",) \
-        else make_profile(c.profile, n)
+    n = config.controller.n_controlled
+    gain, forgetting = controller_gains(config, n)
     return ModalController(reconstructor(interaction, n), basis.modes_to_commands[:, :n], gain, forgetting,
                            delay_frames=config.loop.delay_frames)
 

@@ -105,8 +105,8 @@ def export_aot(bag: str | os.PathLike[str], output: str | os.PathLike[str], *, n
     from soul_ao.bag.events import controller_state, loop_opened, read_parameter_timeline
     from soul_ao.bag.reader import open_bag
     from soul_ao.bag.run_info import analysis_config
-    from soul_ao.commands.analyze import BAND_NM, config_gains
-    from soul_ao.system import make_pupil
+    from soul_ao.physics.science import SCIENCE_BANDS_NM
+    from soul_ao.system import controller_gains, make_pupil
 
     bag, out = Path(bag), Path(output)
     if out.exists():
@@ -155,7 +155,7 @@ def export_aot(bag: str | os.PathLike[str], output: str | os.PathLike[str], *, n
     commands = rows["actuator_commands"].astype(np.float64) * NM_TO_M
     timeline = read_parameter_timeline(bag)
     n_modes = rows["modal_command"].shape[1]
-    gd, fd = config_gains(config, None, n_modes)
+    gd, fd = controller_gains(config, n_modes)
     state = controller_state(timeline, gd, fd)
     n = min(n_modes, state.gain.size)
     opened = loop_opened(bag, timeline)
@@ -191,7 +191,7 @@ def export_aot(bag: str | os.PathLike[str], output: str | os.PathLike[str], *, n
     system = aotpy.AOSystem(
         ao_mode="SCAO", name="SOUL (soul_ao emulator)", date_beginning=start, date_end=end,
         config=json.dumps(config.to_dict(), separators=(",", ":")),      # one ASCII line: a FITS header value
-        strehl_wavelength=BAND_NM.get(config.science.band, 1650.0) * NM_TO_M,
+        strehl_wavelength=SCIENCE_BANDS_NM.get(config.science.band, 1650.0) * NM_TO_M,
         metadata=[aotpy.Metadatum("SOUL_BAG", bag.name, "the rosbag2 bag exported"),
                   aotpy.Metadatum("NGS_RMAG", float(config.guide_star.magnitude_r), "guide star R magnitude"),
                   aotpy.Metadatum("PROFILE", str(config.controller.profile), "controller gain profile")])

@@ -53,9 +53,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                                           "(default: configuration's controller.profile)")
 
 
-BAND_NM = {"H": 1650.0, "J": 1250.0, "FeII": 1644.0}
-
-
 def bag_config(path: str, args: argparse.Namespace):
     """The :class:`~soul_ao.bag.run_info.AnalysisConfig` of the bag: the run's recorded configuration with
     ``--config``/``--set`` over it; for a bag that records none, the configuration given (as before)."""
@@ -69,6 +66,7 @@ def bag_config(path: str, args: argparse.Namespace):
 def summarize(path: str, args: argparse.Namespace):
     """(summary, analysis configuration) of the bag at ``path`` with the options of ``args``."""
     from soul_ao.bag.analysis import TopicNames, summarize_bag
+    from soul_ao.physics.science import SCIENCE_BANDS_NM
 
     ac = bag_config(path, args)
     config = ac.config
@@ -82,21 +80,11 @@ def summarize(path: str, args: argparse.Namespace):
     )
     rate = args.frame_rate or config.loop.frame_rate_hz
     delay = config.loop.delay_frames if args.delay is None else args.delay
-    wavelength = args.wavelength or BAND_NM.get(config.science.band, 1650.0)
+    wavelength = args.wavelength or SCIENCE_BANDS_NM.get(config.science.band, 1650.0)
     summary = summarize_bag(path, frame_rate_hz=rate, delay_frames=delay, topics=topics, wavelength_nm=wavelength,
                             nperseg=args.nperseg, first_frame=args.first_frame, last_frame=args.last_frame,
                             longest_run=True)
     return summary, ac
-
-
-def config_gains(config, profile: str | None, n: int) -> tuple[np.ndarray, np.ndarray]:
-    """Per-mode (g, f) of the configuration's controller (or ``profile``), as SoulSystem builds them."""
-    from soul_ao.physics.controller import make_profile
-
-    name = profile or config.controller.profile
-    if name == "soul_groups":
-        return make_profile(name, n)
-    return make_profile(name, n, gain=config.controller.gain)
 
 
 def _group_label(g: slice) -> str:
@@ -106,6 +94,7 @@ def _group_label(g: slice) -> str:
 def print_analysis(path: str, args: argparse.Namespace) -> int:
     from soul_ao.bag.analysis import median_frequency_hz, rejection_crossover_hz, theoretical_group_rtf2
     from soul_ao.bag.events import controller_state, read_parameter_timeline
+    from soul_ao.system import controller_gains
 
     s, ac = summarize(path, args)
     config = ac.config
@@ -137,7 +126,7 @@ def print_analysis(path: str, args: argparse.Namespace) -> int:
     # -- parameters and RTF theory
     theory = None
     if s.rtf2 is not None:
-        g0, f0 = config_gains(config, args.__dict__.get("profile"), n_modes)
+        g0, f0 = controller_gains(config, n_modes, args.__dict__.get("profile"))
         try:
             state = controller_state(timeline, g0, f0)
             theory = theoretical_group_rtf2(f, state.gain, state.forgetting_factor, s.pol_psd, s.groups,
@@ -272,6 +261,7 @@ def run_info(path: str, s, ac, timeline, args: argparse.Namespace):
     nodes declare them, the rest from the configuration given to the command.
     """
     from soul_ao.bag.plots import RunInfo
+    from soul_ao.physics.science import SCIENCE_BANDS_NM
 
     config = ac.config
     mine = ac.overridden
@@ -294,7 +284,7 @@ def run_info(path: str, s, ac, timeline, args: argparse.Namespace):
                    magnitude_r=float(magnitude if magnitude is not None else config.guide_star.magnitude_r),
                    frames=(int(s.frames[0]), int(s.frames[-1])),
                    force_limit_n=float(limit if limit is not None else config.asm.force_limit_n),
-                   wavelength_nm=args.wavelength or BAND_NM.get(band, 1650.0))
+                   wavelength_nm=args.wavelength or SCIENCE_BANDS_NM.get(band, 1650.0))
     options = [f"{flag} {getattr(args, key)}" for key, flag, _ in _COMMAND_OVERRIDES
                if getattr(args, key, None) is not None]
     if ac.run is not None:

@@ -2,7 +2,7 @@
 
 1. ``start``: a run with the configuration's profile (``controller.profile``), recorded into
    ``bags/start`` (``modal_measurement``, ``modal_command`` and the true ``residual_modes`` kept).
-2. The optimiser of ``soul-ao optimize`` (:func:`soul_ao.commands.optimize.optimize_bag`, with the
+2. The optimiser of ``soul-ao optimize`` (:func:`soul_ao.bag.optimization.optimize_bag`, with the
    options ``optimize`` of the file and ``--first-frame discard``) on that bag, given the scenario's
    configuration: per mode the disturbance PSDs and the ``(g, f)`` minimising the predicted residual;
    the profile is written to ``optimized_profile.yaml`` (what ``optimize -o`` writes).
@@ -77,7 +77,8 @@ def mean_square_residual_nm2(bag: Path, n_modes: int, first_frame: int) -> np.nd
 
 
 def run(spec: dict, output_dir: Path) -> str:
-    from soul_ao.commands.optimize import format_report, optimize_bag, paper_fits, parse, write_profile
+    from soul_ao.bag.optimization import format_report, optimize_bag, paper_fits, write_profile
+    from soul_ao.commands.optimize import parse                  # the file's options are the command's
     from soul_ao.physics.optimizer import fit_forgetting_curves
 
     frames = require(spec, "frames", int, NAME)
@@ -97,8 +98,8 @@ def run(spec: dict, output_dir: Path) -> str:
                               "optimiser and the comparison need")
     bags = output_dir / "bags"
     start = run_recorded("start", config, frames, discard, bags, exclude=exclude)
-    args = parse([str(start.bag), "--first-frame", str(discard), *options])
-    result = optimize_bag(args, config, "the scenario's (config/scenarios/optimize.yaml)")
+    result = optimize_bag(parse([str(start.bag), "--first-frame", str(discard), *options]), config,
+                          "the scenario's (config/scenarios/optimize.yaml)")
     profile = output_dir / PROFILE_FILE
     write_profile(profile, result)
     optimized = run_recorded("optimized", config, frames, discard, bags, exclude=exclude, profile=str(profile))
