@@ -15,7 +15,7 @@ import json
 import sys
 from typing import Any
 
-from soul_ao.nodes.live_view import FORCES_TOPIC, HISTOGRAM_SUFFIX, IMAGE_SUFFIX
+from soul_ao.live_messages import FORCES_TOPIC, HISTOGRAM_SUFFIX, IMAGE_SUFFIX
 
 #: Panel ids (Foxglove's ``<PanelType>!<id>``) in the order of :func:`panels`.
 PANEL_IDS = ("Image!soul_wfs_frame", "Image!soul_mirror_opd", "Plot!soul_residual_modes",

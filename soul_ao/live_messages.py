@@ -32,6 +32,12 @@ FLOAT32_MULTI_ARRAY = "std_msgs/msg/Float32MultiArray"
 IMAGE_SUFFIX = "/image"
 HISTOGRAM_SUFFIX = "/histogram"
 FORCES_TOPIC = "actuator_forces"
+#: Topics shown by default (live and in ``soul-ao bag view``): the telemetry (batched) and the decimated
+#: images, which only observers read.
+DEFAULT_TOPICS = ("strehl", "residual_modes", "modal_command", "modal_measurement", FORCES_TOPIC,
+                  "mirror_opd", "wfs_frame")
+#: Bins of the force histogram over [-limit, +limit].
+DEFAULT_HISTOGRAM_BINS = 41
 
 HISTOGRAM_SCHEMA = {
     "type": "object",

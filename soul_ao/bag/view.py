@@ -8,7 +8,7 @@ an MCAP holding the live view's channels, with the live view's schemas and encod
 (:func:`soul_ao.live_messages.channel_schema`) and messages made by the same functions
 (:mod:`soul_ao.live_messages`):
 
-- ``<ns>/<topic>`` for each of the live view's topics (:data:`~soul_ao.nodes.live_view.DEFAULT_TOPICS`)
+- ``<ns>/<topic>`` for each of the live view's topics (:data:`~soul_ao.live_messages.DEFAULT_TOPICS`)
   the bag holds: ``std_msgs/msg/Float32MultiArray`` (cdr), one frame per message (a batch becomes
   its frames; a one-frame message is copied byte for byte);
 - ``<topic>/image`` of each 2-D one: ``foxglove.RawImage`` (``mono8``, ``frame_id`` ``frame=<k>``);
@@ -222,7 +222,7 @@ def export_view(bag: str | os.PathLike[str], output: str | os.PathLike[str] | No
     from soul_ao.bag.reader import open_bag
     from soul_ao.bag.schemas import FLOAT32_MULTI_ARRAY
     from soul_ao.bag.writer import McapOut
-    from soul_ao.nodes.live_view import DEFAULT_HISTOGRAM_BINS, DEFAULT_TOPICS
+    from soul_ao.live_messages import DEFAULT_HISTOGRAM_BINS, DEFAULT_TOPICS
 
     bag = Path(bag)
     out_path = Path(output) if output is not None else default_output(bag)

@@ -9,7 +9,7 @@ is also a read-only ROS parameter (``host``, ``port``, ``rate_hz``, ``topics``, 
 What it serves (foxglove-sdk's server, subprotocol ``foxglove.sdk.v1``, the messages of
 ``foxglove.websocket.v1``), at most ``rate_hz`` times a second per topic, the newest frame each time:
 
-- every topic of ``topics`` (default :data:`DEFAULT_TOPICS`) under the node's namespace, as
+- every topic of ``topics`` (default :data:`~soul_ao.live_messages.DEFAULT_TOPICS`) under the node's namespace, as
   ``std_msgs/msg/Float32MultiArray`` (encoding ``cdr``, schema ``ros2msg``) holding one frame in the
   soul_ao convention (``layout.dim[0]`` is ``frame=<k>``): a telemetry batch becomes its last frame;
 - each 2-D one (``mirror_opd``, ``wfs_frame``, ``turbulence_opd``) also as ``<topic>/image``, a
@@ -46,20 +46,16 @@ from dataclasses import dataclass, field
 from typing import Any, Sequence
 
 from soul_ao.errors import ParameterError, ShapeError, SoulAOError
-from soul_ao.live_messages import (FLOAT32_MULTI_ARRAY, FORCES_TOPIC, HISTOGRAM_SCHEMA, HISTOGRAM_SUFFIX,
-                                   IMAGE_SUFFIX, JSON_OBJECT_SCHEMA, cdr_string, channel_schema, histogram_message,
-                                   last_frame_cdr, raw_image)
+from soul_ao.live_messages import (DEFAULT_HISTOGRAM_BINS, DEFAULT_TOPICS, FLOAT32_MULTI_ARRAY, FORCES_TOPIC,
+                                   HISTOGRAM_SCHEMA, HISTOGRAM_SUFFIX, IMAGE_SUFFIX, JSON_OBJECT_SCHEMA, cdr_string,
+                                   channel_schema, histogram_message, last_frame_cdr, raw_image)
 from soul_ao.nodes import exit_codes
 from soul_ao.nodes.parent_watch import end_with_parent
 
-#: Topics shown by default: the telemetry (batched) and the decimated images, which only observers read.
-DEFAULT_TOPICS = ("strehl", "residual_modes", "modal_command", "modal_measurement", "actuator_forces",
-                  "mirror_opd", "wfs_frame")
 #: Nodes whose parameters are served by default.
 DEFAULT_NODES = ("turbulence_source", "wfs_camera", "controller", "asm")
 DEFAULT_RATE_HZ = 15.0
 DEFAULT_PORT = 8765
-DEFAULT_HISTOGRAM_BINS = 41
 EVENTS_TOPIC, DIAGNOSTICS_TOPIC = "loop_events", "loop_diagnostics"
 #: Seconds between two looks for new topics (every STARTUP_DISCOVERY_PERIOD_S in the first STARTUP_DISCOVERY_S).
 DISCOVERY_PERIOD_S = 1.0
