@@ -20,6 +20,7 @@ from typing import Any, Mapping, Sequence, get_args, get_origin, get_type_hints
 import yaml
 
 from soul_ao.errors import ConfigError
+from soul_ao.physics.vibrations import VibrationLine
 
 
 
@@ -253,22 +254,6 @@ class MisregistrationConfig:
 
 
 @dataclass(frozen=True)
-class VibrationConfig:
-    """One telescope vibration line: a damped resonance of one KL mode (1 = tip, 2 = tilt)."""
-
-    mode: int
-    frequency_hz: float
-    amplitude_nm: float
-    damping: float = 0.0
-
-    def check(self) -> None:
-        _require(self.mode >= 1, "disturbances.vibrations[].mode", "must be >= 1 (KL mode number, 1 = tip, 2 = tilt)")
-        _require(self.frequency_hz > 0, "disturbances.vibrations[].frequency_hz", "must be > 0 Hz")
-        _require(self.amplitude_nm >= 0, "disturbances.vibrations[].amplitude_nm", "must be >= 0 nm rms")
-        _require(0 <= self.damping < 1, "disturbances.vibrations[].damping", "must be in [0, 1) (0 = pure sinusoid)")
-
-
-@dataclass(frozen=True)
 class OpticalGainConfig:
     """The pyramid's per-mode sensitivity falling with the residual, in the fast model."""
 
@@ -308,7 +293,7 @@ class DisturbancesConfig:
     """What a real loop has that the ideal one lacks; every default is off (the ideal loop, bit for bit)."""
 
     misregistration: MisregistrationConfig = field(default_factory=MisregistrationConfig)
-    vibrations: tuple[VibrationConfig, ...] = ()
+    vibrations: tuple[VibrationLine, ...] = ()    #: checked as they are made (VibrationLine)
     optical_gain: OpticalGainConfig = field(default_factory=OpticalGainConfig)
     daytime: DaytimeConfig = field(default_factory=DaytimeConfig)
     ncpa: NcpaConfig = field(default_factory=NcpaConfig)
@@ -316,8 +301,6 @@ class DisturbancesConfig:
     def check(self) -> None:
         self.misregistration.check()
         self.ncpa.check()
-        for line in self.vibrations:
-            line.check()
         self.optical_gain.check()
         self.daytime.check()
 
@@ -433,7 +416,7 @@ def _build(cls: type, data: Any, prefix: str) -> Any:
             kwargs[f.name] = _convert(data[f.name], hints[f.name], where)
     try:
         return cls(**kwargs)
-    except TypeError as err:
+    except (TypeError, ConfigError) as err:         # ConfigError: a value type that checks itself (VibrationLine)
         raise ConfigError(f"{prefix or 'config'}: {err}") from err
 
 

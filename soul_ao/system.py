@@ -28,7 +28,7 @@ from soul_ao.physics.pupil import Pupil
 from soul_ao.physics.pyramid import PyramidWFS
 from soul_ao.physics.science import SCIENCE_BANDS_NM, ScienceCamera
 from soul_ao.physics.shack_hartmann import ShackHartmannWFS
-from soul_ao.physics.vibrations import VibrationLine, VibrationSource
+from soul_ao.physics.vibrations import VibrationSource
 from soul_ao.physics.von_karman import r0_from_seeing
 
 log = logging.getLogger(__name__)
@@ -65,8 +65,7 @@ def make_vibrations(config: SoulConfig) -> VibrationSource | None:
     lines = config.disturbances.vibrations
     if not lines:
         return None
-    return VibrationSource([VibrationLine(v.mode - 1, v.frequency_hz, v.amplitude_nm, v.damping) for v in lines],
-                           config.loop.frame_time_s, config.seed)
+    return VibrationSource(list(lines), config.loop.frame_time_s, config.seed)
 
 
 def make_detector(config: SoulConfig) -> EMCCD:

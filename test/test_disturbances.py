@@ -83,7 +83,7 @@ def test_a_rotated_mirror_is_rotated_rigidly_and_keeps_its_stiffness():
 # --- vibrations -----------------------------------------------------------------------------------
 @pytest.mark.parametrize("damping", [0.0, 0.05])
 def test_a_vibration_line_has_its_rms_and_its_frequency(damping):
-    source = VibrationSource([VibrationLine(0, 47.0, 30.0, damping)], 1e-3, seed=3)
+    source = VibrationSource([VibrationLine(1, 47.0, 30.0, damping)], 1e-3, seed=3)
     x = np.array([source.step()[0] for _ in range(40000)])
     assert x.std() == pytest.approx(30.0, rel=0.06)
     spectrum = np.abs(np.fft.rfft(x * np.hanning(x.size))) ** 2

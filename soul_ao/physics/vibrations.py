@@ -29,20 +29,31 @@ from soul_ao.errors import ConfigError
 
 @dataclass(frozen=True)
 class VibrationLine:
-    """One line: KL mode index (0-based), frequency [Hz], amplitude [nm rms OPD], damping ratio."""
+    """One line (``disturbances.vibrations[]`` of the configuration): a damped resonance of one KL mode.
 
-    mode_index: int
+    ``mode`` is the KL mode number (1 = tip, 2 = tilt), ``frequency_hz`` the resonance [Hz],
+    ``amplitude_nm`` its rms [nm rms OPD of the mode], ``damping`` its damping ratio (0 = a sinusoid).
+    """
+
+    mode: int
     frequency_hz: float
     amplitude_nm: float
     damping: float = 0.0
 
     def __post_init__(self) -> None:
+        if not self.mode >= 1:
+            raise ConfigError(f"vibration mode must be >= 1 (KL mode number, 1 = tip, 2 = tilt), got {self.mode}")
         if not (self.frequency_hz > 0 and np.isfinite(self.frequency_hz)):
-            raise ConfigError(f"vibration frequency must be finite and > 0 Hz, got {self.frequency_hz}")
+            raise ConfigError(f"vibration frequency_hz must be finite and > 0 Hz, got {self.frequency_hz}")
         if not (self.amplitude_nm >= 0 and np.isfinite(self.amplitude_nm)):
-            raise ConfigError(f"vibration amplitude must be finite and >= 0 nm, got {self.amplitude_nm}")
+            raise ConfigError(f"vibration amplitude_nm must be finite and >= 0 nm rms, got {self.amplitude_nm}")
         if not 0 <= self.damping < 1:
-            raise ConfigError(f"vibration damping must be in [0, 1), got {self.damping}")
+            raise ConfigError(f"vibration damping must be in [0, 1) (0 = pure sinusoid), got {self.damping}")
+
+    @property
+    def mode_index(self) -> int:
+        """The mode's 0-based index in the modal vectors."""
+        return self.mode - 1
 
 
 def ar2_coefficients(frequency_hz: float, damping: float, frame_time_s: float) -> tuple[float, float]:
