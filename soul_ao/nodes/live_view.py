@@ -462,43 +462,34 @@ def options_from_node(node: Any) -> LiveViewOptions:
 
 def main(args: Sequence[str] | None = None) -> int:
     """Entry point of ``ros2 run soul_ao live_view``; returns the exit code."""
-    import rclpy
-    from rclpy.node import Node
-    from rclpy.parameter import Parameter
-    from rclpy.signals import SignalHandlerOptions
     from rclpy.utilities import remove_ros_args
 
     from soul_ao.nodes.base import DEFAULT_NAMESPACE
+    from soul_ao.nodes.one_node import one_node, parameter_overrides
 
     argv = list(sys.argv if args is None else args)
     cli = build_arg_parser().parse_args(remove_ros_args(argv)[1:])
-    overrides = [Parameter(k, value=v) for k, v in vars(cli).items() if v is not None]
-    rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
-    node = view = None
     code = 0
-    try:
-        node = Node("live_view", namespace=DEFAULT_NAMESPACE, parameter_overrides=overrides)
-        view = LiveView(options_from_node(node), node)
-        signal.signal(signal.SIGINT, view.stop)
-        signal.signal(signal.SIGTERM, view.stop)
-        end_with_parent(view.stop)              # its launcher gone: stop as on SIGTERM
-        host = view.options.host
-        print(f"live_view: serving ws://{host}:{view.port} ({view.options.rate_hz:g} messages/s per topic, "
-              f"namespace {view.namespace or '/'}); in Foxglove: Open connection > Foxglove WebSocket", flush=True)
-        view.spin()
-        print("live_view: sent " + ", ".join(f"{t} {n}" for t, n in sorted(view.sent.items())), flush=True)
-        exit_codes.arm_teardown_cut()           # served to the end: a hung ROS teardown is cut (exit 14)
-    except SoulAOError as err:
-        print(f"live_view: error: {err}", file=sys.stderr, flush=True)
-        code = 2
-    finally:
-        if view is not None:
-            view.close()
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
+    with one_node("live_view", argv, namespace=DEFAULT_NAMESPACE, overrides=parameter_overrides(cli)) as node:
+        view = None
+        try:
+            view = LiveView(options_from_node(node), node)
+            signal.signal(signal.SIGINT, view.stop)
+            signal.signal(signal.SIGTERM, view.stop)
+            end_with_parent(view.stop)              # its launcher gone: stop as on SIGTERM
+            host = view.options.host
+            print(f"live_view: serving ws://{host}:{view.port} ({view.options.rate_hz:g} messages/s per topic, "
+                  f"namespace {view.namespace or '/'}); in Foxglove: Open connection > Foxglove WebSocket", flush=True)
+            view.spin()
+            print("live_view: sent " + ", ".join(f"{t} {n}" for t, n in sorted(view.sent.items())), flush=True)
+            exit_codes.arm_teardown_cut()           # served to the end: a hung ROS teardown is cut (exit 14)
+        except SoulAOError as err:
+            print(f"live_view: error: {err}", file=sys.stderr, flush=True)
+            code = 2
+        finally:
+            if view is not None:
+                view.close()
     return code
-
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -214,14 +214,9 @@ def run_player(options: PlayOptions, ros_args: Sequence[str] | None = None) -> i
     Raises:
         BagError: missing or unreadable bag, nothing to replay, unknown type.
     """
-    import rclpy
-    from rclpy.node import Node
-    from rclpy.signals import SignalHandlerOptions
+    from soul_ao.nodes.one_node import one_node
 
-    rclpy.init(args=list(ros_args) if ros_args is not None else None, signal_handler_options=SignalHandlerOptions.NO)
-    node = None
-    try:
-        node = Node("player")
+    with one_node("player", ros_args) as node:
         player = Player(options, node)
         old = {s: signal.signal(s, player.stop) for s in (signal.SIGINT, signal.SIGTERM)}
         try:
@@ -236,10 +231,6 @@ def run_player(options: PlayOptions, ros_args: Sequence[str] | None = None) -> i
         print(report, flush=True)
         time.sleep(0.2)  # let reliable QoS deliver the last messages before the publishers go
         return 0
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
 
 
 class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter):

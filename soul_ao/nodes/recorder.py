@@ -630,58 +630,43 @@ def options_from_node(node: Any) -> RecorderOptions:
 
 def main(args: Sequence[str] | None = None) -> int:
     """Entry point of ``ros2 run soul_ao recorder``; returns (and exits with) the exit code."""
-    import rclpy
-    from rclpy.node import Node
-    from rclpy.parameter import Parameter
-    from rclpy.signals import SignalHandlerOptions
     from rclpy.utilities import remove_ros_args
+
+    from soul_ao.nodes.one_node import one_node, parameter_overrides
 
     argv = list(sys.argv if args is None else args)
     cli = build_arg_parser().parse_args(remove_ros_args(argv)[1:])
-    overrides = [
-        Parameter(key, value=value)
-        for key, value in vars(cli).items()
-        if value is not None
-    ]
-    rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
-    node = None
-    recorder: Recorder | None = None
     code = 0
-    try:
-        node = Node("recorder", parameter_overrides=overrides)
-        recorder = Recorder(options_from_node(node), node)
-        from soul_ao.nodes.recorder_run import RunCapture
-        recorder.run = RunCapture(node, recorder.report_rows, REPORT_KEY)
-        print("recorder: scheduling: " + scheduling.apply_scheduling(
-            recorder.options.rt_priority, scheduling.parse_cpus(recorder.options.cpus)), flush=True)
-        signal.signal(signal.SIGINT, recorder.stop)
-        signal.signal(signal.SIGTERM, recorder.stop)
-        # launcher gone: the loop nodes stop too; take their last telemetry, then finish the bag
-        end_with_parent(lambda: threading.Timer(LAUNCHER_GONE_LINGER_S, recorder.stop).start())
+    with one_node("recorder", argv, overrides=parameter_overrides(cli)) as node:
         try:
-            recorder.spin()
-            recorder.drain()
+            recorder = Recorder(options_from_node(node), node)
+            from soul_ao.nodes.recorder_run import RunCapture
+            recorder.run = RunCapture(node, recorder.report_rows, REPORT_KEY)
+            print("recorder: scheduling: " + scheduling.apply_scheduling(
+                recorder.options.rt_priority, scheduling.parse_cpus(recorder.options.cpus)), flush=True)
+            signal.signal(signal.SIGINT, recorder.stop)
+            signal.signal(signal.SIGTERM, recorder.stop)
+            # launcher gone: the loop nodes stop too; take their last telemetry, then finish the bag
+            end_with_parent(lambda: threading.Timer(LAUNCHER_GONE_LINGER_S, recorder.stop).start())
+            try:
+                recorder.spin()
+                recorder.drain()
+            except SoulAOError as err:
+                recorder.error = err
+                print(f"recorder: error: {err}", file=sys.stderr, flush=True)
+                code = 2
+            try:
+                rows = recorder.close()
+            except Exception as err:  # after a write error the writer may fail in other ways: report it
+                print(f"recorder: error: cannot finish bag {recorder.output}: {err}", file=sys.stderr, flush=True)
+                return 2
+            print_report(recorder, rows)
+            if code == exit_codes.FINISHED:
+                exit_codes.arm_teardown_cut()       # the bag is whole: a hung ROS teardown is cut (exit 14)
         except SoulAOError as err:
-            recorder.error = err
             print(f"recorder: error: {err}", file=sys.stderr, flush=True)
             code = 2
-        try:
-            rows = recorder.close()
-        except Exception as err:  # after a write error the writer may fail in other ways: report it
-            print(f"recorder: error: cannot finish bag {recorder.output}: {err}", file=sys.stderr, flush=True)
-            return 2
-        print_report(recorder, rows)
-        if code == exit_codes.FINISHED:
-            exit_codes.arm_teardown_cut()       # the bag is whole: a hung ROS teardown is cut (exit 14)
-    except SoulAOError as err:
-        print(f"recorder: error: {err}", file=sys.stderr, flush=True)
-        code = 2
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
     return code
-
 
 if __name__ == "__main__":
     sys.exit(main())
