@@ -29,17 +29,18 @@ CPU from the same 2 cores (without it, frames are counted on the batched strehl 
 from __future__ import annotations
 
 import argparse
-import contextlib
 import os
-import subprocess
 import sys
 import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "test"))
 
+from graph_support import busy_processes, cpu_seconds  # noqa: E402
 from soul_ao.config import load_config  # noqa: E402
 from soul_ao.nodes.graph import LOOP_NODES, LoopGraph, LoopMonitor  # noqa: E402
 from soul_ao.nodes.ros_env import unique_domain_id  # noqa: E402
@@ -47,13 +48,6 @@ from soul_ao.system import SoulSystem  # noqa: E402
 
 HOPS = (("turbulence_modes", "slopes", 0), ("slopes", "actuator_commands", 0),
         ("actuator_commands", "actuator_positions", None))
-CLOCK_TICKS = os.sysconf("SC_CLK_TCK")
-
-
-def cpu_seconds(pid: int) -> float:
-    with open(f"/proc/{pid}/stat") as handle:
-        fields = handle.read().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / CLOCK_TICKS     # utime + stime
 
 
 def hop_latencies(monitor: LoopMonitor, delay: int) -> dict[str, list[float]]:
@@ -87,18 +81,6 @@ def recorder_parameters(record: bool, tmp: str) -> dict:
 #: --composed: turbulence + WFS in one process, controller + ASM in another (see soul_ao.nodes.composed).
 TWO_PROCESSES = [("turbulence_source", "wfs_camera"), ("controller", "asm")]
 COMPOSITIONS = {"none": False, "two": TWO_PROCESSES, "one": True}
-
-
-@contextlib.contextmanager
-def busy_processes(n: int):
-    """``n`` CPU-bound processes (normal priority) for the duration of a run."""
-    hogs = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(n)]
-    try:
-        yield
-    finally:
-        for hog in hogs:
-            hog.kill()
-            hog.wait()
 
 
 def recorder_losses(graph: LoopGraph) -> int:

@@ -33,16 +33,11 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "test"))
 
+from graph_support import cpu_seconds  # noqa: E402
 from soul_ao.config import load_config  # noqa: E402
 from soul_ao.nodes.graph import LoopGraph, LoopMonitor  # noqa: E402
 from soul_ao.nodes.ros_env import unique_domain_id  # noqa: E402
 from soul_ao.system import SoulSystem  # noqa: E402
-
-
-def cpu_seconds(pid: int) -> float:
-    with open(f"/proc/{pid}/stat") as handle:
-        fields = handle.read().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def watch(address: str, stop: threading.Event, counts: dict[str, int]) -> None:

@@ -24,28 +24,24 @@ from __future__ import annotations
 
 import argparse
 import os
+import sys
 import tempfile
 import time
+from pathlib import Path
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "test"))
 
+from graph_support import cpu_seconds  # noqa: E402
 from soul_ao.config import load_config  # noqa: E402
 from soul_ao.loop import LockstepLoop  # noqa: E402
 from soul_ao.nodes.graph import LOOP_NODES, LoopGraph, LoopMonitor  # noqa: E402
 from soul_ao.nodes.ros_env import unique_domain_id  # noqa: E402
 from soul_ao.system import SoulSystem  # noqa: E402
 
-CLOCK_TICKS = os.sysconf("SC_CLK_TCK")
 #: Compositions measured with --composed: (label, LoopGraph's composed argument).
 COMPOSITIONS = (("one process", True),
                 ("two processes", [("turbulence_source", "wfs_camera"), ("controller", "asm")]))
-
-
-def cpu_seconds(pid: int) -> float:
-    """User + system CPU seconds of process ``pid`` so far."""
-    with open(f"/proc/{pid}/stat") as handle:
-        fields = handle.read().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / CLOCK_TICKS
 
 
 def case_overrides(case: str) -> list[str]:

@@ -6,6 +6,8 @@ from __future__ import annotations
 import contextlib
 import itertools
 import os
+import subprocess
+import sys
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 
@@ -77,3 +79,22 @@ def lockstep_reference(overrides: Sequence[str], n_frames: int) -> dict[str, np.
         "residual_modes": np.stack([r.wfs.residual_modes_nm for r in results]),
         "strehl": np.stack([[np.float32(r.wfs.strehl), np.float32(r.wfs.residual_rms_nm)] for r in results]),
     }
+
+
+@contextlib.contextmanager
+def busy_processes(n: int) -> Iterator[None]:
+    """``n`` CPU-bound processes (normal priority) beside a run (what a shared machine does to it), killed after."""
+    hogs = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(n)]
+    try:
+        yield
+    finally:
+        for hog in hogs:
+            hog.kill()
+            hog.wait(10)
+
+
+def cpu_seconds(pid: int) -> float:
+    """User + system CPU seconds of process ``pid`` so far (``/proc/<pid>/stat``)."""
+    with open(f"/proc/{pid}/stat") as handle:
+        fields = handle.read().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")

@@ -21,7 +21,8 @@ pytest.importorskip("rclpy")
 from soul_ao.nodes import scheduling  # noqa: E402
 from soul_ao.nodes.graph import SINGLE_THREAD_ENV, LoopGraph, LoopMonitor  # noqa: E402
 from soul_ao.nodes.ros_env import ros_environment  # noqa: E402
-from graph_support import NAMESPACE, calibration_fixture, domain, lockstep_reference  # noqa: E402
+from graph_support import (NAMESPACE, busy_processes, calibration_fixture, cpu_seconds, domain,  # noqa: E402
+                           lockstep_reference)
 
 SMALL = ("wfs.n_subapertures=20", "wfs.pupil_separation_subap=24", "wfs.detector_pixels=60",
          "modes.n_modes=150", "controller.n_controlled=120", "wfs.model=fast")
@@ -79,13 +80,8 @@ def test_paced_graph_is_bit_identical_and_never_early(cache_env, rate_hz):
 def test_paced_graph_at_realtime_priority_holds_its_rate_beside_two_busy_processes(cache_env):
     rate_hz = 100.0
     expected = reference(rate_hz)
-    hogs = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(2)]
-    try:
+    with busy_processes(2):
         run = run_paced(cache_env, rate_hz, rt_priority=20)
-    finally:
-        for hog in hogs:
-            hog.kill()
-            hog.wait(10)
     for topic in TOPICS:
         np.testing.assert_array_equal(run[topic], expected[topic], err_msg=topic)
     # the loop at its rate once started (the first frames pay the processes' first BLAS calls and page
@@ -94,11 +90,6 @@ def test_paced_graph_at_realtime_priority_holds_its_rate_beside_two_busy_process
     assert span < 1.10 * 99 / rate_hz, span
     source = next(d for n, d in run["diagnostics"].items() if n.endswith("turbulence_source"))
     assert source["scheduling"]["policy"] == "fifo" and source["scheduling"]["priority"] == 20, source
-
-
-def cpu_seconds(pid: int) -> float:
-    fields = open(f"/proc/{pid}/stat").read().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 @pytest.mark.skipif(not REALTIME_PERMITTED, reason="SCHED_FIFO is not permitted to this user here")

@@ -11,10 +11,7 @@
 
 from __future__ import annotations
 
-import contextlib
 import os
-import subprocess
-import sys
 import time
 
 import numpy as np
@@ -29,7 +26,7 @@ from soul_ao.loop import LockstepLoop  # noqa: E402
 from soul_ao.nodes import scheduling  # noqa: E402
 from soul_ao.nodes.graph import LOOP_NODES, LoopGraph, LoopMonitor  # noqa: E402
 from soul_ao.system import SoulSystem  # noqa: E402
-from graph_support import calibration_fixture, domain  # noqa: E402
+from graph_support import busy_processes, calibration_fixture, domain  # noqa: E402
 
 SMALL = ("wfs.n_subapertures=20", "wfs.pupil_separation_subap=24", "wfs.detector_pixels=60",
          "modes.n_modes=150", "controller.n_controlled=120", "wfs.model=fast")
@@ -87,18 +84,6 @@ def counters(result: dict, since: dict | None = None) -> tuple[int, int]:
     diags = result["diagnostics"]
     return tuple(sum(d.get(key, 0) - since.get(node, {}).get(key, 0) for node, d in diags.items())
                  for key in ("missed", "late"))
-
-
-@contextlib.contextmanager
-def busy_processes(n: int):
-    """``n`` CPU-bound processes beside the graph (what a shared machine does to it), killed after."""
-    hogs = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(n)]
-    try:
-        yield
-    finally:
-        for hog in hogs:
-            hog.kill()
-            hog.wait(10)
 
 
 def test_realtime_inside_capacity_stays_closed_with_the_lockstep_sr(cache_env, in_process_fps):

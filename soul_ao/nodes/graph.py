@@ -178,7 +178,6 @@ class LoopGraph:
         if unknown:
             raise GraphError(f"cpus: no process {sorted(unknown)} in this graph "
                              f"(processes: {', '.join(n.name for n in self.nodes)})")
-        self.rt_priority = rt_priority
         for name, node in hosted_by.items():
             params = self.parameters.setdefault(name, {})
             if rt_priority:
