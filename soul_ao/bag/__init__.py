@@ -1,8 +1,10 @@
 """Recording and offline analysis of soul_ao telemetry as rosbag2 MCAP bags (no rclpy needed).
 
 ``writer`` writes bags as ``ros2 bag record -s mcap`` does, ``repair`` rebuilds a bag whose writer was
-killed, ``reader`` reads bags with rosbags, ``analysis`` computes AO figures from arrays, ``plots``
-draws them, ``events`` reads the recorded parameter changes; ``cdr`` and ``schemas`` hold the message codec and the ros2msg schemas and type hashes.
+killed (``mcap_scan`` reads a damaged MCAP file record by record), ``reader`` reads bags with rosbags,
+``analysis`` computes AO figures from arrays, ``plots`` draws them, ``events`` reads the recorded
+parameter changes, ``optimization`` runs the gain optimiser on a recorded run; ``cdr`` and ``schemas``
+hold the message codec and the ros2msg schemas and type hashes.
 """
 
 from __future__ import annotations
