@@ -9,7 +9,7 @@ frames, then times ``soul-ao param get controller gain_scale`` run as a subproce
 included), ``--calls`` times each way:
 
 - direct: the call's own DDS participant, discovered by the node first (``--direct``);
-- gateway: through a :class:`soul_ao.nodes.param_client.ParamGateway` in this process, as
+- gateway: through a :class:`soul_ao.nodes.param_gateway.ParamGateway` in this process, as
   ``soul-ao up`` runs one (an already discovered participant).
 
 Prints per-call times and median / max, and the direct calls' discovery time (``--timing``).
@@ -32,7 +32,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 from soul_ao.commands.param import run_request  # noqa: E402
 from soul_ao.config import load_config  # noqa: E402
 from soul_ao.nodes.graph import LoopGraph, LoopMonitor  # noqa: E402
-from soul_ao.nodes.param_client import ParamGateway  # noqa: E402
+from soul_ao.nodes.param_gateway import ParamGateway  # noqa: E402
 from soul_ao.nodes.ros_env import ros_environment, unique_domain_id  # noqa: E402
 from soul_ao.system import SoulSystem  # noqa: E402
 

@@ -28,7 +28,7 @@ def node_names(observer: Participant, expected: set[str], timeout_s: float) -> C
 def test_monitor_and_gateway_of_two_graphs_in_one_domain_have_distinct_names():
     from soul_ao.commands.param import run_request
     from soul_ao.nodes.graph import LoopMonitor
-    from soul_ao.nodes.param_client import ParamGateway
+    from soul_ao.nodes.param_gateway import ParamGateway
 
     d = domain()
     opened = []

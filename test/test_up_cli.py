@@ -252,7 +252,7 @@ def test_sigint_while_recording_prints_the_summary_and_the_recorders_report(env,
 
 def test_gateway_answers_and_a_second_one_in_the_same_domain_keeps_its_socket(tmp_path):
     from soul_ao.commands.param import run_request
-    from soul_ao.nodes.param_client import ParamGateway, ask_gateway, gateway_path
+    from soul_ao.nodes.param_gateway import ParamGateway, ask_gateway, gateway_path
 
     d = unique_domain_id(700)
     assert ask_gateway({"action": "list", "node": "controller"}, domain_id=d) is None      # none yet: go direct

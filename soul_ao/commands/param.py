@@ -96,7 +96,8 @@ def run_request(client: Any, request: dict[str, Any], out: TextIO, err: TextIO) 
 
 
 def main(args: argparse.Namespace) -> int:
-    from soul_ao.nodes.param_client import ParamClient, ask_gateway
+    from soul_ao.nodes.param_client import ParamClient
+    from soul_ao.nodes.param_gateway import ask_gateway
 
     t0 = time.perf_counter()
     request = request_of(args)

@@ -687,7 +687,7 @@ def view_address(log: str) -> str | None:
 def _start_gateway(args: argparse.Namespace, nodes: Sequence[str]) -> Any:
     """The parameter gateway for ``soul-ao param`` (None, with a note, where it cannot start)."""
     from soul_ao.commands.param import run_request
-    from soul_ao.nodes.param_client import ParamGateway
+    from soul_ao.nodes.param_gateway import ParamGateway
 
     try:
         return ParamGateway(run_request, namespace=args.namespace, domain_id=args.domain_id, nodes=nodes)

@@ -28,7 +28,7 @@ that (``bench/bench_live_view.py`` measures the cost).
 
 Parameters: every parameter of the ``nodes`` (default the four loop nodes), named
 ``<node>.<parameter>`` (``/soul/controller.gain_scale``, as ``foxglove_bridge`` names them), read and
-set through the nodes' standard parameter services (:class:`soul_ao.nodes.param_client.ParamHub`):
+set through the nodes' standard parameter services (:class:`soul_ao.nodes.param_gateway.ParamHub`):
 the same checks as ``soul-ao param`` (unknown name, wrong type, read-only), the node's own validation;
 a refusal is sent to the client as an error status naming the node, the parameter and the reason,
 and the value answered is the node's unchanged one. Changes made elsewhere (``soul-ao param``) reach
@@ -236,7 +236,7 @@ class LiveView:
         import foxglove
         from foxglove import Capability
 
-        from soul_ao.nodes.param_client import ParamHub
+        from soul_ao.nodes.param_gateway import ParamHub
 
         self.options, self.node = options, node
         self.log = node.get_logger()
