@@ -8,8 +8,8 @@ import io
 import numpy as np
 import pytest
 
-from soul_ao.commands.up import (RealTimeWatch, WaitingLine, calibration_report, format_event,
-                                 summary_lines)
+from soul_ao.commands.up_output import (RealTimeWatch, WaitingLine, calibration_report, format_event,
+                                        summary_lines)
 
 
 def test_every_event_prints_node_frame_and_what_changed():
