@@ -62,7 +62,6 @@ DISCOVERY_PERIOD_S = 1.0
 STARTUP_DISCOVERY_S, STARTUP_DISCOVERY_PERIOD_S = 10.0, 0.1
 
 
-
 @dataclass
 class LiveViewOptions:
     """Settings of the live view (see the module docstring)."""
@@ -490,6 +489,7 @@ def main(args: Sequence[str] | None = None) -> int:
             if view is not None:
                 view.close()
     return code
+
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -668,5 +668,6 @@ def main(args: Sequence[str] | None = None) -> int:
             code = 2
     return code
 
+
 if __name__ == "__main__":
     sys.exit(main())
