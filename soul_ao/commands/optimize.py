@@ -5,11 +5,12 @@ emulator's true residual ``<ns>/residual_modes``, with the run's configuration (
 above all) as its controller node recorded it (``config_file``, ``overrides``) unless ``--config`` or
 ``--set`` is given: the modal turbulence, noise and aliasing PSDs
 (:mod:`soul_ao.bag.disturbance`), then per mode the ``(g, f)`` that minimises the predicted residual
-within the stability limit (:mod:`soul_ao.physics.optimizer`); the logic is :mod:`soul_ao.bag.optimization`. Prints, per mode group, the disturbance,
-the predicted residual of the recorded gains (beside the measured one when the true residual is
-recorded) and of the optimised ones; fits the paper's three forms of f versus mode number and prints
-the coefficients beside the paper's; writes the profile as a YAML file that the running controller
-takes with ``soul-ao param set controller profile FILE``.
+within the stability limit (:mod:`soul_ao.physics.optimizer`). Prints, per mode group, the
+disturbance, the predicted residual of the recorded gains (beside the measured one when the true
+residual is recorded) and of the optimised ones; fits the paper's three forms of f versus mode number
+and prints the coefficients beside the paper's; writes the profile as a YAML file that the running
+controller takes with ``soul-ao param set controller profile FILE``. The command is the front of
+:mod:`soul_ao.bag.optimization`, which does all of this.
 """
 
 from __future__ import annotations
