@@ -9,7 +9,7 @@ is also a read-only ROS parameter (``host``, ``port``, ``rate_hz``, ``topics``, 
 What it serves (foxglove-sdk's server, subprotocol ``foxglove.sdk.v1``, the messages of
 ``foxglove.websocket.v1``), at most ``rate_hz`` times a second per topic, the newest frame each time:
 
-- every topic of ``topics`` (default :data:`DEFAULT_TOPICS`) under the node's namespace, as
+- every topic of ``topics`` (default :data:`~soul_ao.live_messages.DEFAULT_TOPICS`) under the node's namespace, as
   ``std_msgs/msg/Float32MultiArray`` (encoding ``cdr``, schema ``ros2msg``) holding one frame in the
   soul_ao convention (``layout.dim[0]`` is ``frame=<k>``): a telemetry batch becomes its last frame;
 - each 2-D one (``mirror_opd``, ``wfs_frame``, ``turbulence_opd``) also as ``<topic>/image``, a
@@ -28,7 +28,7 @@ that (``bench/bench_live_view.py`` measures the cost).
 
 Parameters: every parameter of the ``nodes`` (default the four loop nodes), named
 ``<node>.<parameter>`` (``/soul/controller.gain_scale``, as ``foxglove_bridge`` names them), read and
-set through the nodes' standard parameter services (:class:`soul_ao.nodes.param_client.ParamHub`):
+set through the nodes' standard parameter services (:class:`soul_ao.nodes.param_gateway.ParamHub`):
 the same checks as ``soul-ao param`` (unknown name, wrong type, read-only), the node's own validation;
 a refusal is sent to the client as an error status naming the node, the parameter and the reason,
 and the value answered is the node's unchanged one. Changes made elsewhere (``soul-ao param``) reach
@@ -46,25 +46,20 @@ from dataclasses import dataclass, field
 from typing import Any, Sequence
 
 from soul_ao.errors import ParameterError, ShapeError, SoulAOError
-from soul_ao.live_messages import (FLOAT32_MULTI_ARRAY, FORCES_TOPIC, HISTOGRAM_SCHEMA, HISTOGRAM_SUFFIX,
-                                   IMAGE_SUFFIX, JSON_OBJECT_SCHEMA, cdr_string, channel_schema, histogram_message,
-                                   last_frame_cdr, raw_image)
+from soul_ao.live_messages import (DEFAULT_HISTOGRAM_BINS, DEFAULT_TOPICS, FLOAT32_MULTI_ARRAY, FORCES_TOPIC,
+                                   HISTOGRAM_SCHEMA, HISTOGRAM_SUFFIX, IMAGE_SUFFIX, JSON_OBJECT_SCHEMA, cdr_string,
+                                   channel_schema, histogram_message, last_frame_cdr, raw_image)
 from soul_ao.nodes import exit_codes
 from soul_ao.nodes.parent_watch import end_with_parent
 
-#: Topics shown by default: the telemetry (batched) and the decimated images, which only observers read.
-DEFAULT_TOPICS = ("strehl", "residual_modes", "modal_command", "modal_measurement", "actuator_forces",
-                  "mirror_opd", "wfs_frame")
 #: Nodes whose parameters are served by default.
 DEFAULT_NODES = ("turbulence_source", "wfs_camera", "controller", "asm")
 DEFAULT_RATE_HZ = 15.0
 DEFAULT_PORT = 8765
-DEFAULT_HISTOGRAM_BINS = 41
 EVENTS_TOPIC, DIAGNOSTICS_TOPIC = "loop_events", "loop_diagnostics"
 #: Seconds between two looks for new topics (every STARTUP_DISCOVERY_PERIOD_S in the first STARTUP_DISCOVERY_S).
 DISCOVERY_PERIOD_S = 1.0
 STARTUP_DISCOVERY_S, STARTUP_DISCOVERY_PERIOD_S = 10.0, 0.1
-
 
 
 @dataclass
@@ -240,7 +235,7 @@ class LiveView:
         import foxglove
         from foxglove import Capability
 
-        from soul_ao.nodes.param_client import ParamHub
+        from soul_ao.nodes.param_gateway import ParamHub
 
         self.options, self.node = options, node
         self.log = node.get_logger()
@@ -466,41 +461,33 @@ def options_from_node(node: Any) -> LiveViewOptions:
 
 def main(args: Sequence[str] | None = None) -> int:
     """Entry point of ``ros2 run soul_ao live_view``; returns the exit code."""
-    import rclpy
-    from rclpy.node import Node
-    from rclpy.parameter import Parameter
-    from rclpy.signals import SignalHandlerOptions
     from rclpy.utilities import remove_ros_args
 
     from soul_ao.nodes.base import DEFAULT_NAMESPACE
+    from soul_ao.nodes.one_node import one_node, parameter_overrides
 
     argv = list(sys.argv if args is None else args)
     cli = build_arg_parser().parse_args(remove_ros_args(argv)[1:])
-    overrides = [Parameter(k, value=v) for k, v in vars(cli).items() if v is not None]
-    rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
-    node = view = None
     code = 0
-    try:
-        node = Node("live_view", namespace=DEFAULT_NAMESPACE, parameter_overrides=overrides)
-        view = LiveView(options_from_node(node), node)
-        signal.signal(signal.SIGINT, view.stop)
-        signal.signal(signal.SIGTERM, view.stop)
-        end_with_parent(view.stop)              # its launcher gone: stop as on SIGTERM
-        host = view.options.host
-        print(f"live_view: serving ws://{host}:{view.port} ({view.options.rate_hz:g} messages/s per topic, "
-              f"namespace {view.namespace or '/'}); in Foxglove: Open connection > Foxglove WebSocket", flush=True)
-        view.spin()
-        print("live_view: sent " + ", ".join(f"{t} {n}" for t, n in sorted(view.sent.items())), flush=True)
-        exit_codes.arm_teardown_cut()           # served to the end: a hung ROS teardown is cut (exit 14)
-    except SoulAOError as err:
-        print(f"live_view: error: {err}", file=sys.stderr, flush=True)
-        code = 2
-    finally:
-        if view is not None:
-            view.close()
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
+    with one_node("live_view", argv, namespace=DEFAULT_NAMESPACE, overrides=parameter_overrides(cli)) as node:
+        view = None
+        try:
+            view = LiveView(options_from_node(node), node)
+            signal.signal(signal.SIGINT, view.stop)
+            signal.signal(signal.SIGTERM, view.stop)
+            end_with_parent(view.stop)              # its launcher gone: stop as on SIGTERM
+            host = view.options.host
+            print(f"live_view: serving ws://{host}:{view.port} ({view.options.rate_hz:g} messages/s per topic, "
+                  f"namespace {view.namespace or '/'}); in Foxglove: Open connection > Foxglove WebSocket", flush=True)
+            view.spin()
+            print("live_view: sent " + ", ".join(f"{t} {n}" for t, n in sorted(view.sent.items())), flush=True)
+            exit_codes.arm_teardown_cut()           # served to the end: a hung ROS teardown is cut (exit 14)
+        except SoulAOError as err:
+            print(f"live_view: error: {err}", file=sys.stderr, flush=True)
+            code = 2
+        finally:
+            if view is not None:
+                view.close()
     return code
 
 
