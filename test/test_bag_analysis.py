@@ -124,12 +124,43 @@ def test_refuses_bad_input(tmp_path: Path) -> None:
         an.summarize_bag(_write(tmp_path / "other", {"/soul/strehl": np.ones((5, 1))}), frame_rate_hz=FS)
 
 
-def test_plots_write_png(tmp_path: Path) -> None:
+def test_plots_draw_the_summaries_numbers_and_write_a_png_that_reads_back(tmp_path: Path, monkeypatch) -> None:
+    """What a plot draws is the summary's (each curve's points, the densities' unit area, the power
+    difference of 0.74 x the forces: 0.74^2 - 1 = -45.2 %), and the file is a PNG of the figure's size."""
+    import matplotlib.image
+    from soul_ao.bag import plots
+
     turb, res, cmd = _closed_loop(600, 20, delay=2, gain=0.4, seed=8)
     rng = np.random.default_rng(9)
     f = rng.normal(0, 0.3, (600, 672))
     a = an.summarize_arrays(residual_modes=res, modal_commands=cmd, frame_rate_hz=FS, forces=f)
-    b = an.summarize_arrays(residual_modes=res, modal_commands=cmd, frame_rate_hz=FS, forces=0.74 * f)
-    for out in (plot_modal_rms({"A": a, "B": b}, tmp_path / "modal.png"), plot_force_histogram(a, b, tmp_path / "forces.png")):
-        head = out.read_bytes()[:8]
-        assert head == b"\x89PNG\r\n\x1a\n" and out.stat().st_size > 10_000
+    b = an.summarize_arrays(residual_modes=res, modal_commands=0.5 * cmd, frame_rate_hz=FS, forces=0.74 * f)
+    figures = []
+    save = plots._save
+    monkeypatch.setattr(plots, "_save", lambda fig, path: (figures.append(fig), save(fig, path))[1])
+    modal = plot_modal_rms({"A": a, "B": b}, tmp_path / "modal.png")
+    forces = plot_force_histogram(a, b, tmp_path / "forces.png")
+    modal_ax, forces_ax = (fig.axes[0] for fig in figures)
+
+    curves = {line.get_label(): line.get_ydata() for line in modal_ax.get_lines()}
+    assert set(curves) == {"A: residual", "A: turbulence (pseudo-open loop)", "B: residual",
+                           "B: turbulence (pseudo-open loop)"}
+    for label, s in (("A", a), ("B", b)):
+        np.testing.assert_array_equal(curves[f"{label}: residual"], s.residual_rms_nm)
+        np.testing.assert_array_equal(curves[f"{label}: turbulence (pseudo-open loop)"], s.pol_rms_nm)
+    assert modal_ax.get_yscale() == "log"
+
+    stairs = [p for p in forces_ax.patches if hasattr(p, "get_data")]
+    assert len(stairs) == 2
+    for step in stairs:
+        values, edges = step.get_data()[:2]
+        assert np.sum(values * np.diff(edges)) == pytest.approx(1.0)          # a probability density
+    legend = [t.get_text() for t in forces_ax.get_legend().get_texts()]
+    assert any("(-45.2 % vs A)" in t for t in legend), legend
+    assert b.force_power / a.force_power == pytest.approx(0.74**2)
+
+    for out in (modal, forces):
+        assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+        image = matplotlib.image.imread(out)
+        assert image.shape[:2] == (500, 750)                                  # 7.5 x 5 in at 100 dpi
+        assert image[..., :3].std() > 0.05                                     # not a blank canvas

@@ -321,3 +321,62 @@ def test_lost_frames_of_telemetry_batches(tmp_path: Path) -> None:
     series = read_arrays(bag, "/soul/modal_measurement")
     assert series.missing_frames.tolist() == lost_frames
     assert_doctor_clean(bag)
+
+
+def test_the_damaged_file_is_kept_byte_for_byte_and_a_second_repair_changes_nothing(tmp_path: Path) -> None:
+    """``<file>.damaged`` holds the original bytes (the evidence of what went wrong); repairing the
+    repaired bag again finds it complete, rewrites nothing and keeps that backup as it was."""
+    bag = tmp_path / "twice"
+    written = _make_bag(bag)
+    f0 = bag / "twice_0.mcap"
+    offset, length, held = _chunk_contents(f0, 5)
+    _overwrite_middle(f0, offset, length)
+    damaged_bytes = f0.read_bytes()
+    first = repair_bag(bag)
+    assert first.backups == [bag / "twice_0.mcap.damaged"]
+    assert first.backups[0].read_bytes() == damaged_bytes
+    assert first.messages_per_topic == {t: written[t] - len(held.get(t, [])) for t in written}, str(first)
+    repaired_bytes, metadata = f0.read_bytes(), (bag / "metadata.yaml").read_text()
+
+    second = repair_bag(bag)
+    assert second.files[0].complete and not second.backups and not second.files[0].lost, str(second)
+    assert second.messages_per_topic == first.messages_per_topic
+    assert f0.read_bytes() == repaired_bytes and first.backups[0].read_bytes() == damaged_bytes
+    assert yaml.safe_load((bag / "metadata.yaml").read_text()) == yaml.safe_load(metadata)
+    assert _rosbags_counts(bag) == first.messages_per_topic
+    assert_doctor_clean(bag)
+
+
+def test_a_damaged_middle_file_of_a_split_bag_is_repaired_and_the_others_are_left_alone(tmp_path: Path) -> None:
+    """Split by size into several files: a corrupt chunk in the middle one is skipped and reported
+    with its frames; the files before and after are complete, untouched, and every frame they
+    hold reads back."""
+    bag = tmp_path / "split"
+    rng = np.random.default_rng(4)
+    with BagWriter(bag, chunk_size=32_768, max_bag_size_bytes=400_000) as w:
+        w.add_topic("/soul/modal_measurement")
+        for k in range(N_FRAMES):
+            w.write("/soul/modal_measurement", encode_frame(k, rng.normal(size=N_FLOATS).astype(np.float32), ["v"]),
+                    10**18 + k * 1_000_000)
+    files = sorted(bag.glob("*.mcap"), key=lambda p: int(p.stem.rsplit("_", 1)[1]))
+    assert len(files) >= 3, files
+    middle = files[len(files) // 2]
+    with open(middle, "rb") as f:
+        n_chunks = len(make_reader(f).get_summary().chunk_indexes)
+    offset, length, held = _chunk_contents(middle, n_chunks // 2)
+    lost = sorted(held["/soul/modal_measurement"])
+    _overwrite_middle(middle, offset, length)
+    others = {p: p.read_bytes() for p in files if p != middle}
+
+    report = repair_bag(bag)
+    assert report.backups == [middle.with_name(middle.name + ".damaged")]
+    assert [fr.complete for fr in report.files] == [p != middle for p in files], str(report)
+    assert all(p.read_bytes() == data for p, data in others.items())
+    (block,) = [b for fr in report.files for b in fr.lost]
+    assert block.frames["/soul/modal_measurement"] == [(lost[0], lost[-1])], str(report)
+    assert report.messages_per_topic["/soul/modal_measurement"] == N_FRAMES - len(lost)
+    series = read_arrays(bag, "/soul/modal_measurement")
+    assert series.missing_frames.tolist() == lost
+    assert series.frames[0] == 0 and series.frames[-1] == N_FRAMES - 1
+    assert _rosbags_counts(bag)["/soul/modal_measurement"] == N_FRAMES - len(lost)
+    assert_doctor_clean(bag)
