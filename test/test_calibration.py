@@ -110,3 +110,29 @@ def test_tampered_or_stale_cache_is_rebuilt(tmp_path, caplog):
     with caplog.at_level(logging.WARNING):
         cache.get_or_build("m", {"a": 1}, build, expected)
     assert len(calls) == 3 and "checksum" in caplog.text
+
+
+#: A system that calibrates in about a second (10x10 sub-apertures, 60 modes, the fast WFS model).
+TINY = ("wfs.n_subapertures=10", "modes.n_modes=60", "controller.n_controlled=50", "wfs.model=fast")
+
+
+def test_the_cache_directory_is_the_configurations_then_soul_ao_cache_then_xdg_then_home(tmp_path, monkeypatch):
+    """calibration.cache_dir, else $SOUL_AO_CACHE, else $XDG_CACHE_HOME/soul_ao, else ~/.cache/soul_ao
+    (an empty variable counts as unset); a system built so writes its entries there and nowhere else."""
+    from soul_ao.physics.calibration import default_cache_dir
+
+    monkeypatch.setenv("HOME", str(tmp_path / "home"))
+    monkeypatch.setenv("SOUL_AO_CACHE", "")
+    monkeypatch.setenv("XDG_CACHE_HOME", "")
+    assert default_cache_dir() == tmp_path / "home" / ".cache" / "soul_ao"
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    assert default_cache_dir() == tmp_path / "xdg" / "soul_ao"
+    monkeypatch.setenv("SOUL_AO_CACHE", str(tmp_path / "env"))
+    assert default_cache_dir() == tmp_path / "env"
+    assert CalibrationCache().directory == tmp_path / "env"
+    config = load_config(None, [*TINY, f"calibration.cache_dir={tmp_path / 'configured'}"])
+    system = SoulSystem.build(config)
+    assert system.cache.directory == tmp_path / "configured"
+    assert system.cache.used and all(p.parent == tmp_path / "configured" and p.exists()
+                                     for p in system.cache.used.values())
+    assert not (tmp_path / "env").exists() and not (tmp_path / "xdg").exists()

@@ -42,6 +42,13 @@ def test_overrides_and_second_file(tmp_path):
     ("controller.n_controlled=650", "controller.n_controlled", "<= modes.n_modes"),
     ("modes.n_modes=700", "modes.n_modes", "< asm.n_actuators"),
     ("wfs.modulation_points=8", "wfs.modulation_points", "2 pi"),
+    ("safety.residual_limit_nm=0", "safety.residual_limit_nm", "must be > 0 nm"),
+    ("safety.residual_limit_nm=.nan", "safety.residual_limit_nm", "finite"),
+    ("safety.command_limit_nm=-5", "safety.command_limit_nm", "must be > 0 nm"),
+    ("safety.command_limit_nm=.inf", "safety.command_limit_nm", "finite"),
+    ("safety.trip_frames=0", "safety.trip_frames", "must be >= 1"),
+    ("safety.trip_frames=2.5", "safety.trip_frames", "expected an integer"),
+    ("safety.limit_nm=3", "safety.limit_nm", "unknown key"),
 ])
 def test_bad_values_are_refused_naming_the_key(override, key, reason):
     with pytest.raises(ConfigError) as info:
