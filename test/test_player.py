@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import pickle
 import re
+import signal
 import sys
 import textwrap
 from pathlib import Path
@@ -96,6 +97,35 @@ def test_player_republishes_identical_bytes_with_timing_and_rate(bag, tmp_path: 
         due = np.arange(N_MSG) * STEP_NS / rate
         error = (published - published[0]) - due
         assert np.abs(error).max() <= late_ns + 5e6, (rate, late_ns, error)
+
+
+def test_player_loop_replays_the_bag_again_and_again_until_stopped(bag, tmp_path: Path) -> None:
+    """``--loop``: pass after pass, the same bytes in the same order (2.5 passes seen by a subscriber),
+    until SIGINT; the report counts the passes and every message published."""
+    path, payloads = bag
+    env = ros_env(unique_domain_id(23))
+    out = tmp_path / "received.pkl"
+    n = 5 * N_MSG // 2
+    with processes() as procs:
+        sub = start([sys.executable, "-c", SUBSCRIBER, str(out), str(n), TOPIC], env)
+        procs.append(sub)
+        wait_line(sub, "ready", 30)
+        player = start([sys.executable, "-m", "soul_ao.cli", "play", str(path), "--loop", "--rate", "4",
+                        "--include", "modal_measurement", "--wait-subscribers", "20"], env)
+        procs.append(player)
+        s_out, s_err = sub.communicate(timeout=90)
+        assert f"received {n}" in s_out, s_err
+        assert player.poll() is None, player.communicate()          # still replaying: it loops until stopped
+        player.send_signal(signal.SIGINT)
+        p_out, p_err = player.communicate(timeout=30)
+    assert player.returncode == 0, p_err
+    got = pickle.loads(out.read_bytes())
+    assert [b for _, b in got] == (payloads * 3)[:n]                  # pass after pass, identical, in order
+    said = re.search(r"published (\d+) messages in [0-9.]+ s \((\d+) pass\(es\)\)", p_out)
+    assert said, p_out
+    published, passes = int(said.group(1)), int(said.group(2))
+    assert passes >= 3 and n <= published <= passes * N_MSG, p_out
+    assert f"{TOPIC}: {published}" in p_out
 
 
 def test_player_bad_bag_exit_2(tmp_path: Path) -> None:
