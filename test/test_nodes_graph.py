@@ -180,6 +180,45 @@ def test_live_parameters_take_effect_at_a_logged_frame_and_bad_ones_are_refused(
         res = np.sqrt((monitor.array("residual_modes", closed).astype(float) ** 2).sum(axis=1).mean())
         turb = np.sqrt((monitor.array("turbulence_modes", closed).astype(float) ** 2).sum(axis=1).mean())
         assert res < 0.3 * turb                           # closed before the change
+        check_live_parameters_of_the_other_loop_nodes(monitor, d)
+
+
+#: Per node: changes it must refuse (with words of its reason), and one it takes.
+OTHER_NODES_PARAMETERS = {
+    "turbulence_source": ({"seeing_arcsec": (0.0, "seeing_arcsec must be finite and > 0"),
+                           "wind_speed_m_s": ([5.0, 5.0, 5.0], "expected 4 values (one per layer)"),
+                           "wind_direction_deg": ([0.0, float("inf"), 0.0, 0.0], "NaN or infinity")},
+                          {"seeing_arcsec": 1.0}),
+    "wfs_camera": ({"magnitude_r": (30.0, "magnitude_r must be in [-5, 25] mag"),
+                    "read_noise_e": (-1.0, "read_noise_e must be finite and >= 0")},
+                   {"magnitude_r": 12.0}),
+    "asm": ({"stroke_limit_nm": (0.0, "stroke_limit_nm must be finite and > 0 nm"),
+             "force_limit_n": (float("nan"), "force_limit_n must be finite and > 0 N"),
+             "limit_action": ("explode", "limit_action must be one of")},
+            {"force_limit_n": 2.0}),
+}
+
+
+def check_live_parameters_of_the_other_loop_nodes(monitor: LoopMonitor, domain_id: int) -> None:
+    """In the running graph the turbulence source, the camera and the ASM refuse bad values with
+    their reason, changing nothing, and take a good one at a frame their parameters event names."""
+    for node, (refused, accepted) in OTHER_NODES_PARAMETERS.items():
+        with ParamClient(node, namespace=NAMESPACE, domain_id=domain_id) as client:
+            before = client.get(list({**refused, **accepted}))
+            for name, (value, words) in refused.items():
+                [(_, ok, reason)] = client.set({name: value})
+                assert not ok and words in reason, (node, name, reason)
+            assert client.get(list(before)) == before, node
+            assert [(name, ok) for name, ok, _ in client.set(accepted)] == [(name, True) for name in accepted]
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline and not _parameter_events(monitor, node):
+            time.sleep(0.05)
+        [event] = _parameter_events(monitor, node)
+        assert event["changes"] == accepted and event["frame"] > 0, event
+
+
+def _parameter_events(monitor: LoopMonitor, node: str) -> list[dict]:
+    return [e for e in list(monitor.events) if e["event"] == "parameters" and e["node"] == f"{NAMESPACE}/{node}"]
 
 
 def test_killed_node_restarts_and_rejoins_bad_messages_are_refused_and_sigusr1_shows_where_a_node_is(cache_env):
@@ -193,13 +232,21 @@ def test_killed_node_restarts_and_rejoins_bad_messages_are_refused_and_sigusr1_s
     with LoopMonitor(("slopes", "strehl"), namespace=NAMESPACE, domain_id=d) as monitor, \
             LoopGraph(overrides=SMALL, namespace=NAMESPACE, domain_id=d, env=cache_env) as graph:
         assert monitor.wait_for("slopes", 40, 60), graph.log("wfs_camera")
-        graph.kill("controller")
+        graph.kill("controller")                          # returns once the process is reaped
+        killed_ns = time.time_ns()
         assert ("controller", -9) in graph.poll()
-        time.sleep(2.0)                     # the frames already in flight (up to d) are measured first
-        stalled = max(monitor.values["slopes"])
-        time.sleep(0.5)
-        assert max(monitor.values["slopes"]) == stalled             # lock-step: a dead peer stalls the loop
         graph.restart("controller")
+        # Lock-step: a dead peer stalls the loop. Told from the clocks, not from a wait: between the
+        # kill and the moment the restarted controller starts its executor (its process start and
+        # calibration load: seconds; the time of its log line), the camera publishes (DDS source
+        # timestamps) only the frames already in flight: at most d = 2, the positions of the
+        # commands sent before the kill.
+        restarted = _log_time_ns(graph, "controller", "scheduling: ", 2, 60)
+        assert restarted, graph.log("controller")
+        slopes_sent = monitor.publish_times("slopes")
+        between = sorted(k for k, sent in slopes_sent.items() if killed_ns < sent < restarted)
+        assert len(between) <= 2, (between, graph.log("wfs_camera")[-1000:])
+        stalled = max(k for k, sent in slopes_sent.items() if sent < restarted)
         assert monitor.wait_for("slopes", stalled + 40, 60), graph.log("controller")
         assert not graph.poll()
         late = sorted(monitor.values["strehl"])[-20:]
@@ -230,6 +277,21 @@ def test_killed_node_restarts_and_rejoins_bad_messages_are_refused_and_sigusr1_s
                          r"  File \".*soul_ao/nodes/base\.py\", line \d+ in run_nodes", graph.log("controller"))
         assert monitor.wait_for("slopes", monitor.count("slopes") + 20, 30), graph.log("controller")
         assert not graph.poll()
+
+
+def _log_time_ns(graph: LoopGraph, node: str, words: str, nth: int, timeout_s: float) -> int | None:
+    """When node ``node`` logged its ``nth`` line holding ``words`` (ns of the system clock, from the
+    ROS log line's stamp; its log holds every process of the node, restarts appended), once it has
+    (None after ``timeout_s``)."""
+    pattern = re.compile(r"^\[\w+\] \[(\d+)\.(\d{9})\] \[[^]]*\]: " + re.escape(words), re.M)
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        stamps = pattern.findall(graph.log(node))
+        if len(stamps) >= nth:
+            seconds, nanoseconds = stamps[nth - 1]
+            return int(seconds) * 1_000_000_000 + int(nanoseconds)
+        time.sleep(0.05)
+    return None
 
 
 def start_asm_and_see_it_publish(exe, env, command_prefix=()):

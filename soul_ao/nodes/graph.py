@@ -470,6 +470,12 @@ class LoopMonitor:
         with self._lock:
             return len(self.stamps[topic])
 
+    def publish_times(self, topic: str) -> dict[int, int]:
+        """Each frame of ``topic`` seen so far and when its publisher sent it (DDS source timestamp,
+        ns of the system clock); a frame published again keeps its latest time."""
+        with self._lock:
+            return {frame: sent for frame, (sent, _) in self.stamps[topic].items()}
+
     def wait_for(self, topic: str, n_frames: int, timeout_s: float) -> bool:
         """Wait until ``n_frames`` frames of ``topic`` were seen."""
         deadline = time.monotonic() + timeout_s
