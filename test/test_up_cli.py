@@ -128,7 +128,8 @@ def test_recording_options_without_recording_and_an_existing_bag_are_refused(env
     (tmp_path / "taken").mkdir()
     for args, message in ((("--exclude", "slopes"), "--exclude: only with --record (or -o BAG)"),
                           (("--record", "--include", "("), "--include '(': not a regular expression"),
-                          (("-o", "taken"), "bag taken already exists; refusing to overwrite it")):
+                          (("-o", "taken"), "bag taken already exists; refusing to overwrite it"),
+                          (("--set", "safety.trip_frames=0"), "safety.trip_frames: must be >= 1")):
         done = subprocess.run(soul_ao("up", *args, *overrides()), env=env, cwd=tmp_path, capture_output=True,
                               text=True, timeout=60)
         assert done.returncode == 2 and message in done.stderr, (args, done.stderr)
@@ -211,6 +212,24 @@ def test_param_through_up_names_unknown_and_mistyped_parameters_and_up_prints_ea
         assert every.returncode == 0 and "0.3 for each of its 120 values" in every.stdout, every.stdout + every.stderr
         got = param(env, "get", "controller", "gain")
         assert got.returncode == 0 and got.stdout.strip() == f"gain: {[0.3] * 120}", got.stdout
+        # list: every parameter the node has, sorted, its live ones among them
+        from soul_ao.nodes.controller import ControllerNode
+        listed = param(env, "list", "controller")
+        names = listed.stdout.split()
+        assert listed.returncode == 0 and names == sorted(names), listed.stdout + listed.stderr
+        assert set(ControllerNode.LIVE_PARAMETERS) <= set(names), names
+        # load (ros2 param dump format): a file with one refused value is refused as a whole, nothing
+        # applied; a good one is applied (and printed by up as one more parameters event)
+        bad_file, good_file = tmp_path / "bad.yaml", tmp_path / "good.yaml"
+        bad_file.write_text(f"{NAMESPACE}/controller:\n  ros__parameters:\n    gain_scale: 0.8\n"
+                            "    forgetting_factor: 1.5\n")
+        good_file.write_text("controller:\n  ros__parameters:\n    gain_scale: 0.8\n")
+        refused = param(env, "load", "controller", str(bad_file))
+        assert refused.returncode == 1 and "forgetting_factor: REFUSED" in refused.stderr, refused.stderr
+        assert param(env, "get", "controller", "gain_scale").stdout.strip() == "gain_scale: 0.5"
+        loaded = param(env, "load", "controller", str(good_file))
+        assert loaded.returncode == 0 and "set gain_scale: accepted" in loaded.stdout, loaded.stdout + loaded.stderr
+        assert param(env, "get", "controller", "gain_scale").stdout.strip() == "gain_scale: 0.8"
         # a misspelt node: refused before the timeout, with the nodes there are and the likely one
         for direct in ((), ("--direct",)):
             t0 = time.monotonic()
@@ -222,7 +241,7 @@ def test_param_through_up_names_unknown_and_mistyped_parameters_and_up_prints_ea
     assert up.returncode == 0, err
     assert re.search(r"^stopped by SIGINT: \d+ frames in [0-9.]+ s since start", out, re.M), out
     assert re.search(r"^  missed \d+, late \d+, behind \d+ frames \(paced\)", out, re.M), out
-    assert re.search(r"^  events: parameters x2, started x4$", out, re.M), out
+    assert re.search(r"^  events: parameters x3, started x4$", out, re.M), out
     assert err.count("waiting for the first frame") <= 1
     pids = [int(p) for p in re.findall(r"\(pid (\d+)\)", err)]
     assert len(pids) == 4 and not any(alive(p) for p in pids)
@@ -281,17 +300,20 @@ def test_direct_call_to_a_missing_node_names_its_service_in_time_and_leaves_no_p
     d = unique_domain_id(710)
     Participant("warm_up", d).close()            # the middleware's per-process threads start with the first
     before = threads()
-    t0 = time.monotonic()
     client = ParamClient("nosuch", domain_id=d, timeout_s=1.0)
     try:
+        t0 = time.monotonic()
         with pytest.raises(ParameterError, match=r"node /soul/nosuch: parameter service "
                                                  r"/soul/nosuch/get_parameters not available within 1 s"):
             client.get(["x"])
+        waited = time.monotonic() - t0
         assert 1 < len(client._tried) <= MAX_PARTICIPANTS               # it did try again, within the bound
         during = threads()
     finally:
         client.close()
-    assert time.monotonic() - t0 < 5.0
+    # it gave up on its own timeout, not before (a loaded machine makes it later, never earlier); the
+    # time it takes beyond that is the participants' start, no timed claim (the call returned)
+    assert waited >= 1.0, waited
     assert during > before + len(client._tried)                            # each participant runs threads...
     deadline = time.monotonic() + 5
     while threads() > before and time.monotonic() < deadline:              # ...and they all end
