@@ -45,7 +45,8 @@ def live(tmp_path_factory):
         loop = graph.LoopGraph(overrides=OVERRIDES, pacing="lockstep", domain_id=domain, namespace=ns, env=env,
                                observers=1)
         loop.add_node("live_view", parameters={"port": 0, "rate_hz": RATE_HZ})
-        with graph.LoopMonitor(["strehl", "residual_modes", "mirror_opd", "turbulence_modes"], namespace=ns,
+        with graph.LoopMonitor(["strehl", "residual_modes", "mirror_opd", "turbulence_modes", "actuator_forces"],
+                               namespace=ns,
                                domain_id=domain) as monitor, \
                 loop:
             port = None
@@ -110,10 +111,19 @@ def test_three_topics_arrive_decimated_with_the_loop_s_frames(live):
         expected = np.rint((opd - opd.min()) * (255.0 / (opd.max() - opd.min()))).astype(np.uint8)
         assert np.array_equal(np.frombuffer(m.data, np.uint8).reshape(N_PIXELS, N_PIXELS), expected)
 
+    # The force histogram: at least one (it once was checked on whatever came, none included), each
+    # the loop's own forces of its frame counted over the ASM's limit, as the monitor received them.
     import json
-    for _, payload in client.messages.get(f"{ns}/actuator_forces/histogram", []):
-        h = json.loads(payload)
-        assert sum(h["actuators"]) == N_ACTUATORS and len(h["force_n"]) == 41 and h["limit_n"] == 1.0, h
+    from soul_ao.live_messages import force_histogram
+
+    topic = f"{ns}/actuator_forces/histogram"
+    assert client.wait(lambda: client.messages.get(topic), 30), {t: len(client.messages.get(t, [])) for t in wanted}
+    histograms = [json.loads(payload) for _, payload in client.messages[topic]]
+    assert monitor.wait_for("actuator_forces", max(h["frame"] for h in histograms) + 1, 30)
+    for h in histograms:
+        expected = force_histogram(monitor.values["actuator_forces"][h["frame"]], 1.0, 41)
+        assert {k: h[k] for k in expected} == expected, h["frame"]
+        assert sum(h["actuators"]) == N_ACTUATORS
 
 
 def test_parameters_set_through_the_live_view_reach_the_node_and_a_bad_one_is_refused(live):
