@@ -68,8 +68,13 @@ def test_misregistration_costs_sr_growing_with_the_shift_and_a_large_one_breaks_
         strehl[shift] = summary.long_exposure_strehl
     assert strehl[0.0] > strehl[0.3] > strehl[0.6], strehl
     assert strehl[0.0] - strehl[0.6] > 2 * (strehl[0.0] - strehl[0.3]) > 0      # grows faster than the shift
-    _, broken = run(["disturbances.misregistration.shift_x_subap=1.5"])
-    assert broken.safety_trip is not None or broken.long_exposure_strehl < 0.5 * strehl[0.0], broken.format()
+    # 1.5 sub-apertures: the interaction matrix no longer describes the WFS, the loop diverges and
+    # the RTC's guard opens it, naming the divergence, once it has lasted safety.trip_frames frames
+    loop, broken = run(["disturbances.misregistration.shift_x_subap=1.5"])
+    assert broken.safety_trip is not None, broken.format()
+    frame, reason = broken.safety_trip
+    assert frame >= loop.config.safety.trip_frames and "loop diverging" in reason, broken.safety_trip
+    assert broken.long_exposure_strehl < 0.5 * strehl[0.0], broken.format()
 
 
 def test_a_rotated_mirror_is_rotated_rigidly_and_keeps_its_stiffness():
