@@ -149,22 +149,25 @@ def test_in_process_bag_equals_the_lockstep_graph_bag(graph_bag, tmp_path, cache
     np.testing.assert_array_equal(s_graph.residual_psd, s_mine.residual_psd)
     np.testing.assert_array_equal(s_graph.pol_psd, s_mine.pol_psd)
     assert s_graph.force_power == s_mine.force_power
-    # every node's live parameters are declared, with the starting values the graph's nodes declared
-    # (the graph's recorder catches only the declarations made after it subscribed: compare those)
+    # every node's live parameters are declared, with the starting values the graph's nodes declared:
+    # the graph's run record holds what each node answered when asked at the start (its parameter
+    # timeline catches only the declarations made after the recorder matched: none on a busy machine)
     import importlib
 
-    recorded = {(c.node, c.name): c.value for c in split_timeline(read_parameter_timeline(graph_path))[0]}
+    from soul_ao.bag.run_info import read_run
+
     declared = {(c.node, c.name): c.value for c in split_timeline(read_parameter_timeline(mine))[0]}
+    started = read_run(graph_path).parameters
     for node, cls in (("turbulence_source", "TurbulenceSourceNode"), ("wfs_camera", "WfsCameraNode"),
                       ("controller", "ControllerNode"), ("asm", "AsmNode")):
         names = getattr(importlib.import_module(f"soul_ao.nodes.{node}"), cls).LIVE_PARAMETERS
         assert {(f"/soul/{node}", n) for n in names} <= set(declared), node
-    # (how many the graph's recorder caught depends on when DDS discovery matched it: none, on a busy
-    # machine; the values of those it caught must agree)
-    common = set(recorded) & set(declared)
-    for key in common:
-        assert np.allclose(recorded[key], declared[key]) if isinstance(declared[key], list) and key[1] != "overrides" \
-            else recorded[key] == declared[key], key
+        for name in names:
+            graph_value, value = started[f"/soul/{node}"][name], declared[(f"/soul/{node}", name)]
+            if isinstance(value, list):
+                np.testing.assert_array_equal(graph_value, value, err_msg=f"{node}.{name}")
+            else:
+                assert graph_value == value, (node, name, graph_value, value)
 
 
 def test_a_recorded_parameter_change_reads_back_with_its_frame(tmp_path, cache) -> None:
