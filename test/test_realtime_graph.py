@@ -66,19 +66,53 @@ def run(cache_env, n_frames: int, *, pacing: str, overrides=(), timeout_s: float
             settled: dict = {}
             if settle_frames:
                 monitor.wait_for("strehl", settle_frames, timeout_s)
-                time.sleep(1.1)                               # the nodes' next diagnostics (1 Hz)
-                settled = {k: dict(v) for k, v in monitor.diagnostics.items()}
+                settled = fresh_diagnostics(monitor, timeout_s=10)       # each node's next ones (1 Hz)
             if run_for_s is None:
                 graph.wait(timeout_s, LOOP_NODES)
+                final_diagnostics_and_telemetry(monitor, graph, timeout_s=10)
             else:
                 monitor.wait_for("strehl", 1, timeout_s)
-                time.sleep(run_for_s)
-            time.sleep(1.5)                                   # the last diagnostics and telemetry
+                time.sleep(run_for_s)                         # (the experiment's length, not a wait for something)
+                fresh_diagnostics(monitor, timeout_s=10)
             logs = {n.name: graph.log(n.name)[-2000:] for n in graph.nodes}
         frames = sorted(monitor.values["strehl"])
         return {"frames": frames, "strehl": monitor.array("strehl", frames) if frames else np.zeros((0, 2)),
                 "events": list(monitor.events), "diagnostics": dict(monitor.diagnostics),
                 "diagnostics_settled": settled, "logs": logs}
+
+
+def _until(condition, timeout_s: float) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while not condition():
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.05)
+    return True
+
+
+def fresh_diagnostics(monitor: LoopMonitor, *, timeout_s: float) -> dict:
+    """Each loop node's diagnostics published after this call (the nodes publish them once a second):
+    a copy, once every node's have come."""
+    names = [f"{NAMESPACE}/{n}" for n in LOOP_NODES]
+    seen = {n: monitor.diagnostics.get(n) for n in names}
+    assert _until(lambda: all(monitor.diagnostics.get(n) not in (None, seen[n]) for n in names), timeout_s), \
+        ("no fresh diagnostics", seen, monitor.diagnostics)
+    return {k: dict(v) for k, v in monitor.diagnostics.items()}
+
+
+def final_diagnostics_and_telemetry(monitor: LoopMonitor, graph: LoopGraph, *, timeout_s: float) -> None:
+    """Wait for what finished nodes published last: each one's diagnostics of the frame its log says
+    it stopped after, and the camera's telemetry up to that frame."""
+    import re
+
+    last = {}
+    for name in LOOP_NODES:
+        said = re.search(r"max_frames=\d+ reached after frame (\d+)", graph.log(name))
+        assert said, graph.report()
+        last[name] = int(said.group(1))
+    assert _until(lambda: all(monitor.diagnostics.get(f"{NAMESPACE}/{n}", {}).get("frame") == k
+                              for n, k in last.items()), timeout_s), (last, monitor.diagnostics)
+    assert _until(lambda: last["wfs_camera"] in monitor.values["strehl"], timeout_s), last
 
 
 def counters(result: dict, since: dict | None = None) -> tuple[int, int]:
@@ -139,10 +173,16 @@ def test_overload_is_counted_and_the_loop_never_left_diverging(cache_env, in_pro
     assert frames, result["logs"]
     assert missed + late > 0.1 * (frames[-1] + 1), (missed, late, frames[-1], result["diagnostics"])
     opened = [e for e in result["events"] if e["event"] == "loop_opened"]
-    last_rms = result["strehl"][-50:, 1].mean()
-    limit = load_config(None, SMALL).safety.residual_limit_nm
-    # never left diverging: bounded by the open-loop turbulence, or opened by the guard with its reason
-    assert last_rms < limit or (opened and "loop diverging" in opened[0]["reason"]), (last_rms, opened)
+    config = load_config(None, SMALL)
+    limit, rms = config.safety.residual_limit_nm, result["strehl"][:, 1]
+    # never left diverging: it stays bounded; or the guard opens it, saying why, and from d frames
+    # after that (the mirror flattened) the residual is the open-loop turbulence, below the limit
+    if opened:
+        assert "loop diverging" in opened[0]["reason"], opened
+        after = [i for i, k in enumerate(frames) if k > opened[0]["frame"] + config.loop.delay_frames]
+        assert after and rms[after].mean() < limit, (opened, rms[after])
+    else:
+        assert rms[-50:].mean() < limit, rms[-50:]
 
 
 def test_batched_telemetry_bag_analyses_like_the_per_frame_bag(cache_env, tmp_path):
