@@ -7,7 +7,6 @@ bad scenario files are refused by name.
 from __future__ import annotations
 
 import copy
-import re
 from pathlib import Path
 
 import numpy as np
@@ -56,13 +55,20 @@ def test_short_run_reports_the_papers_sr_beside_the_emulators(tmp_path):
     table = rows(report)
     assert sorted(table) == [9, 10]
     assert table[10][6] == "35.5" and table[9][6] == "-"             # the paper's numbers
+    # The emulator's loops both close (same seed every run: measured SR 80.6 and 81.1 % on the 2-core
+    # VM), where the paper's P.I. failed to bootstrap: the report says so. Each SR is what its
+    # residual implies in H (Marechal, exp(-(2 pi rms / 1650 nm)^2): the fast model's residual is
+    # small-phase), so the SR column and the residual column agree.
     for n in (9, 10):
-        if table[n][-1].startswith("closed"):
-            assert 0 < float(table[n][7]) <= 100
-        else:
-            assert re.search(r"at frame \d+", table[n][-1])
+        assert table[n][-1] == "closed", table[n]
+        sr_percent, rms_nm = float(table[n][7]), float(table[n][8])
+        assert 50 < sr_percent <= 100, table[n]
+        assert sr_percent == pytest.approx(100 * np.exp(-(2 * np.pi * rms_nm / 1650.0) ** 2), abs=2.0), table[n]
     assert "columns 9-10" in report and "paper's P.I. failed to bootstrap" in report
-    assert (tmp_path / "table1_sr.png").stat().st_size > 0
+    assert "the emulator's closed (not reproduced)" in report
+    import matplotlib.image
+    image = matplotlib.image.imread(tmp_path / "table1_sr.png")              # a PNG that reads back, not blank
+    assert image.ndim == 3 and min(image.shape[:2]) > 100 and image[..., :3].std() > 0.05
     # each column's bag reads back through the real reader: its forces give the report's peak
     forces = read_arrays(tmp_path / "bags" / "10_LI", "/soul/actuator_forces")
     kept = (forces.frames >= 200) & (forces.frames < 400)
