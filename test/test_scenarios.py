@@ -69,6 +69,40 @@ def test_night_short_leaky_integrator_needs_less_power(tmp_path, capsys) -> None
     assert len(strehls) == 2 and all(0.6 < sr < 0.8 for sr in strehls), rows
 
 
+def test_night_disturbed_short_runs_both_loops_with_the_files_disturbances_and_reports_what_its_bags_hold(
+        tmp_path, capsys) -> None:
+    """``scenario night_disturbed --short``: the night test's two runs, each with the file's
+    disturbances (mis-registration, the 13 Hz tip/tilt lines, optical gain: as each bag's run record
+    says), the short block's frames, both loops closed; the power saving the report prints is the one
+    its bags give (measured on the 2-core VM: 21.0 %, the paper's 45 % and the 30 % goal not met)."""
+    from soul_ao.bag.analysis import summarize_bag
+    from soul_ao.bag.run_info import read_run
+
+    out = tmp_path / "night_disturbed"
+    assert cli(["scenario", "night_disturbed", "--short", "-o", str(out)]) == 0
+    report = (out / "report.md").read_text()
+    assert report in capsys.readouterr().out
+    spec = load_spec("night_disturbed", short=True)
+    wanted = spec["config"]["disturbances"]
+    power = {}
+    for label, profile in (("P_I", "integrator"), ("L_I", "commissioning")):
+        run = read_run(out / "bags" / label)
+        config = run.config()
+        d = config.disturbances
+        assert config.controller.profile == profile and run.max_frames == spec["frames"] == 700
+        assert d.optical_gain.enabled and d.misregistration.shift_x_subap == wanted["misregistration"]["shift_x_subap"]
+        assert [(v.mode, v.frequency_hz, v.amplitude_nm, v.damping) for v in d.vibrations] == \
+            [(v["mode"], v["frequency_hz"], v["amplitude_nm"], v["damping"]) for v in wanted["vibrations"]]
+        s = summarize_bag(out / "bags" / label, frame_rate_hz=1000.0, delay_frames=2, first_frame=spec["discard"],
+                          nperseg=spec["nperseg"])
+        assert s.frames.size == spec["frames"] - spec["discard"]
+        assert np.all(s.residual_variance_nm2[:30] < 0.05 * s.pol_rms_nm[:30] ** 2)     # the loop is closed
+        power[label] = s.force_power
+    saved = 100 * (1 - power["L_I"] / power["P_I"])
+    assert saved > 5, power                                    # the L.I. needs less power, disturbed too
+    assert f"| force power saved by L.I. vs P.I. | {saved:.1f} % | 45 % | >= 30 %: " in report, (saved, report)
+
+
 def test_eris_short_the_spatial_filter_removes_aliasing(tmp_path) -> None:
     """Fig. 8's first finding: with the spatial filter the Shack-Hartmann's closed-loop residual is
     lower on the modes aliasing feeds (noiseless geometric SH: aliasing is its only error), for the
