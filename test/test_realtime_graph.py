@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import re
 import subprocess
 import sys
 import time
@@ -103,8 +104,6 @@ def fresh_diagnostics(monitor: LoopMonitor, *, timeout_s: float) -> dict:
 def final_diagnostics_and_telemetry(monitor: LoopMonitor, graph: LoopGraph, *, timeout_s: float) -> None:
     """Wait for what finished nodes published last: each one's diagnostics of the frame its log says
     it stopped after, and the camera's telemetry up to that frame."""
-    import re
-
     last = {}
     for name in LOOP_NODES:
         said = re.search(r"max_frames=\d+ reached after frame (\d+)", graph.log(name))
