@@ -1,14 +1,16 @@
 """Catch the rare hung ROS teardown of a node process with a native stack (issue 17 item 2).
 
 Runs short lock-step graphs (the graph tests' small system) one after another, for ``--minutes``.
-Every node process that has logged "run complete ... leaving ROS" (the line before its ROS teardown)
-and is still alive ``--hang-s`` later is caught: ``py-spy dump --native`` (Python and C frames of
-every thread) and ``gdb`` (``thread apply all bt``) write its stacks to ``--out``, before the
-teardown cut (10 + 2 s) ends it. Prints one line per graph and a summary: graphs run, node exits
-by code, teardown times (log line to exit), hangs caught.
+Each node process arms its teardown cut after logging "run complete ... leaving ROS" (the line
+before its ROS teardown): 3 s later it writes its own Python tracebacks (faulthandler), thread
+states and native stacks (py-spy, :mod:`soul_ao.nodes.native_stacks`) to its log, 9 s after that
+the cut ends it (exit code 14). A node still alive ``--hang-s`` after that line is caught here too:
+its thread states again (do the CPU ticks grow: spinning, or waiting?) and ``gdb``'s ``thread apply
+all bt`` go to ``--out``/stacks-PID.txt, and the graph's logs are kept. Prints one line per graph
+and a summary: graphs run, node exits by code, teardown times (log line to exit), hangs caught.
 
 Usage: ``python bench/stress_teardown.py --minutes 20 --out /tmp/teardown`` (py-spy: ``pip install
-py-spy``; ptrace must be allowed: root, or ``kernel.yama.ptrace_scope=0``).
+py-spy``, gdb: ``apt-get install gdb``; ptrace must be allowed: root, or ``kernel.yama.ptrace_scope=0``).
 """
 
 from __future__ import annotations
@@ -19,20 +21,23 @@ import shutil
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from collections import Counter
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "test"))
 
+from soul_ao.nodes.exit_codes import TEARDOWN_WATCHDOG_S  # noqa: E402
+from soul_ao.nodes.native_stacks import THREAD_STATES  # noqa: E402
+
 LEAVING = "run complete: every frame published; leaving ROS"
 
 
 def native_stacks(pid: int, out: Path) -> None:
-    """py-spy and gdb stacks of ``pid`` into ``out``/stacks-PID.txt."""
+    """Thread states and gdb's stacks of ``pid`` into ``out``/stacks-PID.txt (after the node's own dump)."""
     parts = []
-    py_spy = shutil.which("py-spy") or str(Path(sys.executable).with_name("py-spy"))
-    for command in ([py_spy, "dump", "--native", "--pid", str(pid)],
+    for command in (["bash", "-c", THREAD_STATES.format(pid=pid)],
                     ["gdb", "-p", str(pid), "-batch", "-ex", "thread apply all bt"]):
         try:
             done = subprocess.run(command, capture_output=True, text=True, timeout=60)
@@ -50,7 +55,8 @@ def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--minutes", type=float, default=20.0)
     p.add_argument("--frames", type=int, default=30)
-    p.add_argument("--hang-s", type=float, default=3.0, help="a teardown longer than this is caught")
+    p.add_argument("--hang-s", type=float, default=6.0, help="a teardown longer than this is caught here "
+                   "(after the node's own dump at 3 s)")
     p.add_argument("--out", default="/tmp/soul_ao_teardown")
     args = p.parse_args()
     out = Path(args.out)
@@ -67,6 +73,7 @@ def main() -> int:
             leaving_at: dict[str, float] = {}
             hung: list[str] = []
             exited_at: dict[str, float] = {}
+            captures: list[threading.Thread] = []
             with LoopGraph(overrides=SMALL, namespace=f"/stress{os.getpid()}", domain_id=domain(),
                            max_frames=args.frames, env=env, log_dir=logs) as graph:
                 deadline = time.monotonic() + 120
@@ -77,7 +84,9 @@ def main() -> int:
                             leaving_at[node.name] = now
                         if node.name in leaving_at and node.returncode() is None and \
                                 now - leaving_at[node.name] > args.hang_s and node.name not in hung:
-                            native_stacks(node.pid, out)
+                            capture = threading.Thread(target=native_stacks, args=(node.pid, out))
+                            capture.start()             # (at once: the graph's other nodes may hang too)
+                            captures.append(capture)
                             hung.append(node.name)
                             caught.append(f"graph {graphs}: {node.name}")
                             print(f"graph {graphs}: {node.name} (pid {node.pid}) hung in its teardown: stacks in "
@@ -85,13 +94,17 @@ def main() -> int:
                         if node.returncode() is not None and node.name not in exited_at:
                             exited_at[node.name] = now
                     time.sleep(0.02)
+                for capture in captures:
+                    capture.join()
+                took = {name: exited_at[name] - leaving_at[name] for name in exited_at if name in leaving_at}
+                teardown_s.extend(took.values())
                 for name, rc in graph.poll():
                     codes[rc] += 1
-                    if name in leaving_at and name in exited_at:
-                        teardown_s.append(exited_at[name] - leaving_at[name])
-            if not hung:
+            slow = max(took.values(), default=0.0) > TEARDOWN_WATCHDOG_S      # (its log has the node's own dump)
+            if not hung and not slow and all(rc == 0 for _, rc in graph.poll()):
                 shutil.rmtree(logs, ignore_errors=True)
-            print(f"graph {graphs}: exit codes {sorted(rc for _, rc in graph.poll())}", flush=True)
+            print(f"graph {graphs}: exit codes {sorted(rc for _, rc in graph.poll())}, teardown max "
+                  f"{max(took.values(), default=0.0):.2f} s", flush=True)
     t = sorted(teardown_s)
     print(f"{graphs} graphs, node exits by code {dict(codes)}, hangs caught {len(caught)}; teardown (log line to "
           f"exit, 20 ms polling): median {t[len(t) // 2]:.2f} s, max {t[-1]:.2f} s" if t else f"{graphs} graphs")

@@ -1,13 +1,14 @@
 """The teardown cut: a node whose run is complete cannot hang in its ROS teardown, even in a C call
-that holds the GIL; it leaves with exit code 14 and its traceback in the log."""
+that holds the GIL; it leaves with exit code 14, its Python tracebacks and native stacks in the log."""
 
 from __future__ import annotations
 
+import re
 import subprocess
 import sys
 import time
 
-from soul_ao.nodes import exit_codes
+from soul_ao.nodes import exit_codes, native_stacks
 
 HANG_HOLDING_THE_GIL = """
 import ctypes
@@ -27,3 +28,55 @@ def test_a_hung_teardown_is_cut_with_its_own_code_and_a_traceback():
     assert took < 20, took                                  # cut after 0.5 + 2 s, not the 60 s sleep
     assert "Timeout (0:00:00.5" in done.stderr and 'File "<string>", line 5 in <module>' in done.stderr, done.stderr
     assert exit_codes.TEARDOWN_CUT in exit_codes.FINISHED_CODES and "cut" in exit_codes.describe(14)
+
+
+TEARDOWN_BLOCKED_ON_A_LOCK = """
+import threading
+from soul_ao.nodes.exit_codes import arm_teardown_cut
+
+held = threading.Lock()
+taken = threading.Event()
+def keep_the_lock():
+    with held:
+        taken.set()
+        threading.Event().wait()
+threading.Thread(target=keep_the_lock, name="keeper", daemon=True).start()
+taken.wait()
+
+def destroy_shared_handle():
+    held.acquire()                    # never returns: the keeper never lets go
+arm_teardown_cut(1.0, 8.0)
+destroy_shared_handle()
+print("not cut")
+"""
+
+
+def test_a_teardown_blocked_on_a_lock_leaves_both_stacks_naming_the_blocking_frame():
+    """A real deadlock (the main thread waits for a lock another thread keeps): past the threshold
+    the log names the blocked call in Python (faulthandler) and in native frames (py-spy, a dev
+    requirement, or gdb), the lock's C wait below it, before the cut ends the process with 14."""
+    assert native_stacks.dump_command(0) is not None, "neither py-spy (requirements-dev.txt) nor gdb is installed"
+    done = subprocess.run([sys.executable, "-c", TEARDOWN_BLOCKED_ON_A_LOCK], capture_output=True, text=True,
+                          timeout=60)
+    log = done.stderr
+    assert done.returncode == exit_codes.TEARDOWN_CUT, (done.returncode, log)
+    assert "not cut" not in done.stdout
+    python_part, _, native_part = log.partition(native_stacks.HEADER)
+    blocked, caller, keeper = (line_of(TEARDOWN_BLOCKED_ON_A_LOCK, text) for text in
+                               ("held.acquire()", "destroy_shared_handle()\nprint", "threading.Event().wait()"))
+    # faulthandler: the main thread stands in the blocking call, the keeper in its wait
+    assert re.search(rf'File "<string>", line {blocked} in destroy_shared_handle\n\s+File "<string>", line {caller} in <module>',
+                     python_part), log
+    assert f'line {keeper} in keep_the_lock' in python_part, log
+    assert native_part, log                                   # the watcher wrote its header, then the stacks
+    if "py-spy" in native_part.splitlines()[0]:
+        # the C frames of the lock's wait, directly under the Python frame that asked for it
+        assert re.search(r"PyThread_acquire_lock_timed.*\n.*lock_PyThread_acquire_lock.*\n\s+"
+                         rf"destroy_shared_handle \(<string>:{blocked}\)", native_part), log
+    else:
+        assert re.search(r"in PyThread_acquire_lock_timed", native_part), log
+
+
+def line_of(source: str, text: str) -> int:
+    """Line number (1-based, as tracebacks count in ``python -c``) where ``text`` starts in ``source``."""
+    return source[: source.index(text)].count("\n") + 1

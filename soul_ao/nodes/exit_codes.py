@@ -10,6 +10,8 @@ import faulthandler
 import math
 import signal
 
+from soul_ao.nodes.native_stacks import watch_native_stacks
+
 #: The run ended as asked (max_frames, or a stop signal): every frame published and acknowledged.
 FINISHED = 0
 #: A bad configuration or input, named on stderr.
@@ -29,10 +31,11 @@ TEARDOWN_CUT = int(signal.SIGALRM)
 #: Exit codes of a node that finished its run (a launcher reports TEARDOWN_CUT as a warning).
 FINISHED_CODES = (FINISHED, TEARDOWN_CUT)
 #: Seconds the ROS teardown of a process whose work is complete may take before every thread's
-#: traceback goes to its log; TEARDOWN_CUT_S later it ends with TEARDOWN_CUT. Normal teardown takes
-#: 10-30 ms, the interpreter's exit up to ~2 s at load 9.
-TEARDOWN_WATCHDOG_S = 10.0
-TEARDOWN_CUT_S = 2.0
+#: Python traceback (faulthandler) and native stack (:mod:`soul_ao.nodes.native_stacks`) go to its
+#: log; TEARDOWN_CUT_S later it ends with TEARDOWN_CUT. Normal teardown takes 10-30 ms, the
+#: interpreter's exit up to ~2 s at load 9; a native dump takes ~0.6 s (py-spy), ~5 s (gdb).
+TEARDOWN_WATCHDOG_S = 3.0
+TEARDOWN_CUT_S = 9.0
 
 
 def describe(code: int) -> str:
@@ -53,11 +56,13 @@ def describe(code: int) -> str:
 def arm_teardown_cut(watchdog_s: float = TEARDOWN_WATCHDOG_S, cut_s: float = TEARDOWN_CUT_S) -> bool:
     """Bound the ROS teardown of a process whose work is complete, whatever holds the GIL.
 
-    After ``watchdog_s`` faulthandler writes every thread's traceback to stderr (it needs no GIL);
-    ``cut_s`` later SIGALRM, whose handler is libc's ``_exit`` itself (no Python code runs, so a C
-    call that holds the GIL cannot stop it), ends the process with :data:`TEARDOWN_CUT` (the
-    signal's number). This also bounds the interpreter's own exit, where faulthandler is already
-    off. Any earlier faulthandler watchdog is replaced. Returns True once armed.
+    After ``watchdog_s`` faulthandler writes every thread's traceback to stderr (it needs no GIL)
+    and a watcher process started now writes every thread's native stack there (py-spy or gdb,
+    where installed: :func:`soul_ao.nodes.native_stacks.watch_native_stacks`); ``cut_s`` later
+    SIGALRM, whose handler is libc's ``_exit`` itself (no Python code runs, so a C call that holds
+    the GIL cannot stop it), ends the process with :data:`TEARDOWN_CUT` (the signal's number). This
+    also bounds the interpreter's own exit, where faulthandler is already off (the native watcher
+    still sees it). Any earlier faulthandler watchdog is replaced. Returns True once armed.
     """
     import ctypes
 
@@ -70,5 +75,6 @@ def arm_teardown_cut(watchdog_s: float = TEARDOWN_WATCHDOG_S, cut_s: float = TEA
         return True
     faulthandler.cancel_dump_traceback_later()
     faulthandler.dump_traceback_later(watchdog_s, exit=False)
+    watch_native_stacks(watchdog_s, "in its ROS teardown")
     signal.alarm(int(math.ceil(watchdog_s + cut_s)))
     return True
