@@ -22,7 +22,6 @@ EXPECTED_SKIPS = {
     r"no `ip` command|network namespaces cannot be made here": "two network namespaces need iproute2 and root",
     r"no /dev/full": "the disk-full test needs the /dev/full device",
     r"no /dev/shm": "Fast DDS shared memory needs /dev/shm",
-    r"only \d+ node exits recorded": "a run of part of test_nodes_graph.py (-k): its summary test has nothing to judge",
     r"not a git checkout": "a source tree without .git has no ignore rules to check",
     r"SCHED_FIFO is not permitted|may not use SCHED_FIFO": "real-time scheduling needs root, CAP_SYS_NICE or an rtprio limit",
     r"needs root and setpriv|unprivileged user (cannot import soul_ao|has an rtprio limit)":

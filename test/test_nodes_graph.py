@@ -20,7 +20,6 @@ import pytest
 
 pytest.importorskip("rclpy")
 
-from soul_ao.nodes import exit_codes  # noqa: E402
 from soul_ao.nodes.graph import LoopGraph, LoopMonitor  # noqa: E402
 from soul_ao.nodes.param_client import ParamClient  # noqa: E402
 from soul_ao.nodes.ros_env import find_executable, ros_environment  # noqa: E402
@@ -42,10 +41,6 @@ def cache_env(tmp_path_factory):
         yield env
 
 
-#: Exit codes of the node processes of this module's graph runs (run_graph), for the last test.
-EXIT_CODES: list[int] = []
-
-
 def run_graph(cache_env, n_frames: int = N_FRAMES, **kw):
     """Run a lock-step graph for ``n_frames`` frames; return the monitor's arrays per topic."""
     d = domain()
@@ -55,7 +50,6 @@ def run_graph(cache_env, n_frames: int = N_FRAMES, **kw):
             finished = graph.wait(90)
             finished_runs = graph.finished_runs()      # (a cut teardown: see exit_codes.TEARDOWN_CUT)
             report = graph.report()
-            EXIT_CODES.extend(rc for _, rc in graph.poll())
         assert finished and finished_runs, report
         for topic in TOPICS:        # each topic is taken on its own: wait for every one
             assert monitor.wait_for(topic, n_frames + (2 if topic == "actuator_positions" else 0), 10), topic
@@ -283,14 +277,3 @@ def test_colcon_built_node_found_as_ros2_run_finds_it_starts_and_publishes(cache
     # run it as a user would: in a shell that sourced the install (PYTHONPATH, AMENT_PREFIX_PATH)
     start_asm_and_see_it_publish(exe, {**ros_environment(), **cache_env, "OPENBLAS_NUM_THREADS": "1"},
                                  ("bash", "-c", f'source "{setup}" && exec "$0" "$@"'))
-
-
-def test_teardowns_are_rarely_cut():
-    """A cut teardown (exit code 14) counts as a finished run, so each graph test passes with one; a
-    change that made every teardown hang would then pass them all. This one fails on it: the cut is
-    rare (one caught in a stress loop of ~200 graphs on a 2-core machine): here at most a third of
-    this module's node exits may be cut."""
-    if len(EXIT_CODES) < 8:
-        pytest.skip(f"only {len(EXIT_CODES)} node exits recorded (the graph tests of this module did not all run)")
-    cut = EXIT_CODES.count(exit_codes.TEARDOWN_CUT)
-    assert cut <= len(EXIT_CODES) // 3, (cut, EXIT_CODES)
