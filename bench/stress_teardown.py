@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import os
 import shutil
+import signal
 import subprocess
 import sys
 import tempfile
@@ -65,9 +66,11 @@ def main() -> int:
     teardown_s: list[float] = []
     caught: list[str] = []
     graphs = 0
+    stop: list[int] = []                # Ctrl-C: finish this graph, then the summary
+    signal.signal(signal.SIGINT, lambda signum, _frame: stop.append(signum))
     with tempfile.TemporaryDirectory() as cache, calibration_cache(Path(cache), SMALL) as env:
         end = time.monotonic() + 60 * args.minutes
-        while time.monotonic() < end:
+        while time.monotonic() < end and not stop:
             graphs += 1
             logs = out / f"graph-{graphs}"
             leaving_at: dict[str, float] = {}

@@ -80,3 +80,30 @@ def test_a_teardown_blocked_on_a_lock_leaves_both_stacks_naming_the_blocking_fra
 def line_of(source: str, text: str) -> int:
     """Line number (1-based, as tracebacks count in ``python -c``) where ``text`` starts in ``source``."""
     return source[: source.index(text)].count("\n") + 1
+
+
+LEAVING_A_FINISHED_PROCESS = """
+import atexit, sys
+from soul_ao.nodes.exit_codes import leave
+
+class Finalized:
+    def __del__(self):
+        print("finalized", flush=True)
+kept = Finalized()                                  # freed only by the interpreter's finalization
+atexit.register(lambda: print("atexit ran"))
+print("buffered line")                              # (stdout is a pipe: block-buffered, not yet written)
+sys.stderr.write("stderr line")
+leave(3)
+"""
+
+
+def test_a_finished_process_leaves_with_its_code_its_output_flushed_and_no_finalization():
+    done = subprocess.run([sys.executable, "-c", LEAVING_A_FINISHED_PROCESS], capture_output=True, text=True,
+                          timeout=60)
+    assert done.returncode == 3, done
+    assert done.stdout.splitlines() == ["buffered line", "atexit ran"], done.stdout
+    assert done.stderr == "stderr line", done.stderr
+    # the control: the same process ending normally is finalized
+    normal = subprocess.run([sys.executable, "-c", LEAVING_A_FINISHED_PROCESS.replace("leave(3)", "")],
+                            capture_output=True, text=True, timeout=60)
+    assert normal.returncode == 0 and normal.stdout.splitlines()[-1] == "finalized", normal

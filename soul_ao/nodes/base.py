@@ -44,7 +44,7 @@ import sys
 import time
 from collections import deque
 from collections.abc import Callable, Sequence
-from typing import Any
+from typing import Any, NoReturn
 
 import numpy as np
 
@@ -497,7 +497,8 @@ def run_node(node_class: type[LoopNode], args: Sequence[str] | None = None) -> i
     filled telemetry batches and waits for its readers (a recorder) to acknowledge them, so a run
     stopped by Ctrl-C loses no telemetry. A second signal leaves at once. Leaving is bounded
     (:data:`EXIT_WATCHDOG_S`, to the process's end); SIGUSR1 writes every thread's traceback to the
-    node's stderr (its log) and the node runs on.
+    node's stderr (its log) and the node runs on. Once ROS is shut down the process ends with its
+    exit code at once, without the interpreter's finalization (:func:`soul_ao.nodes.exit_codes.leave`).
 
     ``-h``/``--help`` before ``--ros-args`` prints the node's parameters, topics and defaults
     (:mod:`soul_ao.nodes.node_help`) and returns 0 without starting ROS.
@@ -512,7 +513,7 @@ def run_node(node_class: type[LoopNode], args: Sequence[str] | None = None) -> i
 
 
 def run_nodes(node_classes: Sequence[type[LoopNode]], args: Sequence[str] | None = None, *,
-              with_recorder: bool = False) -> int:
+              with_recorder: bool = False) -> NoReturn:
     """Several loop nodes composed in one process: one system built once and shared (each stage
     uses its own part of it, as in :class:`soul_ao.loop.LockstepLoop`), one executor; otherwise as
     :func:`run_node`, which is the one-node case. ``with_recorder``: the recorder joins them
@@ -600,9 +601,9 @@ def run_nodes(node_classes: Sequence[type[LoopNode]], args: Sequence[str] | None
         for node in nodes:
             node.destroy_node()
         rclpy.try_shutdown()
-    # The watchdog stays armed: the interpreter's own exit, 0.7-1.9 s after this return (measured,
-    # 4 loop nodes at load 9), is bounded too. run_nodes is the main() of its process.
-    return code
+    # run_nodes is the main() of its process: it leaves here, skipping the interpreter's finalization
+    # (see exit_codes.leave); the watchdog stays armed until then.
+    exit_codes.leave(code)
 
 
 def _launcher_gone(node_classes: Sequence[type[LoopNode]], stop_signal: list[int]) -> None:

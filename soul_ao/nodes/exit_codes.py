@@ -1,14 +1,18 @@
 """Exit codes of the node processes, for the launchers (``soul-ao up``, :class:`soul_ao.nodes.graph.LoopGraph`),
-and the teardown cut that gives one of them.
+the teardown cut that gives one of them, and :func:`leave`, how a node process ends once its work is done.
 
 No ROS import here: a launcher reads these without rclpy.
 """
 
 from __future__ import annotations
 
+import atexit
 import faulthandler
 import math
+import os
 import signal
+import sys
+from typing import NoReturn
 
 from soul_ao.nodes.native_stacks import watch_native_stacks
 
@@ -26,14 +30,18 @@ EXIT_WATCHDOG = 1
 #: alive, so the hang is inside rcl/rmw/Fast DDS. Before, a node exiting 1 (the exit watchdog) after
 #: its last frame failed 2 of 7 full test-suite runs, where the phase was not logged. The frames
 #: were all delivered; the peers see the node leave when its participant's lease ends. The cut is
-#: SIGALRM, whose handler is libc's ``_exit(signum)``: 14.
+#: SIGALRM, whose handler is libc's ``_exit(signum)``: 14. Cut 24 times more in a stress loop
+#: (bench/stress_teardown.py, 2026-12-22, the 2-core VM beside another graph's SCHED_FIFO nodes, load
+#: ~20): each in the interpreter's finalization, not in ROS (no Python frame, the main thread running,
+#: its CPU time growing 10-30 ms a second: starved); the 11 native dumps that finished there all show
+#: ``gc_collect_main``. Hence :func:`leave`.
 TEARDOWN_CUT = int(signal.SIGALRM)
 #: Exit codes of a node that finished its run (a launcher reports TEARDOWN_CUT as a warning).
 FINISHED_CODES = (FINISHED, TEARDOWN_CUT)
 #: Seconds the ROS teardown of a process whose work is complete may take before every thread's
 #: Python traceback (faulthandler) and native stack (:mod:`soul_ao.nodes.native_stacks`) go to its
-#: log; TEARDOWN_CUT_S later it ends with TEARDOWN_CUT. Normal teardown takes 10-30 ms, the
-#: interpreter's exit up to ~2 s at load 9; a native dump takes ~0.6 s (py-spy), ~5 s (gdb).
+#: log; TEARDOWN_CUT_S later it ends with TEARDOWN_CUT. Normal teardown takes 10-30 ms; a native
+#: dump takes ~0.6 s (py-spy), ~5 s (gdb) on an idle machine.
 TEARDOWN_WATCHDOG_S = 3.0
 TEARDOWN_CUT_S = 9.0
 
@@ -78,3 +86,23 @@ def arm_teardown_cut(watchdog_s: float = TEARDOWN_WATCHDOG_S, cut_s: float = TEA
     watch_native_stacks(watchdog_s, "in its ROS teardown")
     signal.alarm(int(math.ceil(watchdog_s + cut_s)))
     return True
+
+
+def leave(code: int) -> NoReturn:
+    """End this process now with ``code``, without the interpreter's finalization: the atexit
+    callbacks run and stdout and stderr are flushed, then ``os._exit``.
+
+    For the main() of a node process once its ROS teardown is done (context shut down, its log
+    written): the finalization left would only free memory, at a cost of 0.23-0.26 s of CPU per
+    loop node (measured on the 2-core VM: 0.012 s with ``os._exit``). A node starved of CPU (beside
+    a real-time graph whose SCHED_FIFO processes take most of both cores, at load ~20) took 8-14 s
+    of wall time there, and its teardown was cut (exit 14) in 4 of 5 graphs: the cut counted the
+    interpreter's exit, not a ROS hang.
+    """
+    atexit._run_exitfuncs()
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):       # (closed, or its reader gone: nothing more to say)
+            pass
+    os._exit(code)
