@@ -50,7 +50,7 @@ def native_stacks(pid: int, out: Path) -> None:
 
 def main() -> int:
     from graph_support import calibration_cache, domain
-    from soul_ao.nodes.graph import LoopGraph
+    from soul_ao.nodes.graph import LOOP_NODES, LoopGraph
     from test_nodes_graph import SMALL
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -59,6 +59,8 @@ def main() -> int:
     p.add_argument("--hang-s", type=float, default=6.0, help="a teardown longer than this is caught here "
                    "(after the node's own dump at 3 s)")
     p.add_argument("--out", default="/tmp/soul_ao_teardown")
+    p.add_argument("--nice", type=int, default=0, help="run the nodes at this niceness (19: starved of CPU by "
+                   "whatever else runs, as beside another graph's SCHED_FIFO processes)")
     args = p.parse_args()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -78,8 +80,9 @@ def main() -> int:
             exited_at: dict[str, float] = {}
             captures: list[threading.Thread] = []
             with LoopGraph(overrides=SMALL, namespace=f"/stress{os.getpid()}", domain_id=domain(),
-                           max_frames=args.frames, env=env, log_dir=logs) as graph:
-                deadline = time.monotonic() + 120
+                           max_frames=args.frames, env=env, log_dir=logs,
+                           launch_prefix={name: ["nice", "-n", str(args.nice)] for name in LOOP_NODES}) as graph:
+                deadline = time.monotonic() + 240
                 while graph.running() and time.monotonic() < deadline:
                     now = time.monotonic()
                     for node in graph.nodes:
