@@ -94,10 +94,10 @@ def leave(code: int) -> NoReturn:
 
     For the main() of a node process once its ROS teardown is done (context shut down, its log
     written): the finalization left would only free memory, at a cost of 0.23-0.26 s of CPU per
-    loop node (measured on the 2-core VM: 0.012 s with ``os._exit``). A node starved of CPU (beside
-    a real-time graph whose SCHED_FIFO processes take most of both cores, at load ~20) took 8-14 s
-    of wall time there, and its teardown was cut (exit 14) in 4 of 5 graphs: the cut counted the
-    interpreter's exit, not a ROS hang.
+    loop node (measured on the 2-core VM: 0.012 s with ``os._exit``). Starved of CPU there (beside
+    a real-time graph whose SCHED_FIFO processes took most of both cores, load ~20), it took up to
+    14 s of wall time, and 24 of 132 node exits were cut (exit 14): the cut counted the
+    interpreter's exit, not a ROS hang (see :data:`TEARDOWN_CUT`).
     """
     atexit._run_exitfuncs()
     for stream in (sys.stdout, sys.stderr):

@@ -5,9 +5,9 @@ frames below that call too, which only a debugger attached from another process 
 :func:`watch_native_stacks` starts that other process in advance (a hung C call may hold the GIL,
 so nothing in this process could start it then): one ``bash`` that waits on a pipe whose write end
 only this process holds. If the pipe closes (the process is gone) it leaves at once; if it is
-still open ``after_s`` later, it runs ``py-spy dump --native`` (Python and C frames of every
-thread; gdb's ``thread apply all bt`` where py-spy is not installed) on this process, into this
-process's stderr (a node's log). No ROS import here.
+still open ``after_s`` later, it writes the state of every thread (from /proc) and runs ``py-spy
+dump --native`` (Python and C frames of every thread; gdb's ``thread apply all bt`` where py-spy is
+not installed) on this process, into this process's stderr (a node's log). No ROS import here.
 """
 
 from __future__ import annotations
@@ -50,20 +50,19 @@ def dump_command(pid: int) -> list[str] | None:
 
 
 def watch_native_stacks(after_s: float, what: str) -> bool:
-    """Have this process's native stacks written to its stderr if it is still alive ``after_s`` from
-    now; ``what`` says what it is doing (for the header line). Returns False (and writes why) when
-    no dump tool is installed or the watcher cannot start; the process goes on either way."""
+    """Have this process's thread states and native stacks written to its stderr if it is still alive
+    ``after_s`` from now (the states alone where neither py-spy nor gdb is installed); ``what`` says
+    what it is doing (for the header line). Returns False (and writes why) when the watcher cannot
+    start; the process goes on either way."""
     pid = os.getpid()
     command = dump_command(pid)
-    if command is None:
-        print(f"soul_ao: pid {pid}: no py-spy or gdb installed: no native stacks if {what} hangs",
-              file=sys.stderr, flush=True)
-        return False
-    header = f"soul_ao: pid {pid} still {what} after {after_s:g} s: {HEADER} ({Path(command[0]).name}):"
+    tool = Path(command[0]).name if command else "no py-spy or gdb installed: thread states only"
+    header = f"soul_ao: pid {pid} still {what} after {after_s:g} s: {HEADER} ({tool}):"
     script = (f"read -r -t {after_s:g} _; [ $? -gt 128 ] || exit 0\n"      # (> 128: timed out; 1: EOF, pid gone)
               f"echo {shlex.quote(header)} >&2\n"
-              f"{THREAD_STATES.format(pid=pid)} >&2\n"
-              f"exec timeout --foreground {DUMP_TIMEOUT_S} {shlex.join(command)} >&2")
+              f"{THREAD_STATES.format(pid=pid)} >&2\n")
+    if command:
+        script += f"exec timeout --foreground {DUMP_TIMEOUT_S} {shlex.join(command)} >&2"
     read_end, write_end = os.pipe()             # (both non-inheritable: no other child keeps it open)
     try:
         watcher = subprocess.Popen(["bash", "-c", script], stdin=read_end, stdout=subprocess.DEVNULL)
