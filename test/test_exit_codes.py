@@ -3,6 +3,7 @@ that holds the GIL; it leaves with exit code 14, its Python tracebacks and nativ
 
 from __future__ import annotations
 
+import os
 import re
 import subprocess
 import sys
@@ -83,7 +84,7 @@ def line_of(source: str, text: str) -> int:
 
 
 LEAVING_A_FINISHED_PROCESS = """
-import atexit, sys
+import atexit, ctypes, sys
 from soul_ao.nodes.exit_codes import leave
 
 class Finalized:
@@ -93,17 +94,19 @@ kept = Finalized()                                  # freed only by the interpre
 atexit.register(lambda: print("atexit ran"))
 print("buffered line")                              # (stdout is a pipe: block-buffered, not yet written)
 sys.stderr.write("stderr line")
+ctypes.CDLL(None).printf(b"C line\\n")               # (C's stdout: its own buffer, as rcutils' log lines)
 leave(3)
 """
 
 
 def test_a_finished_process_leaves_with_its_code_its_output_flushed_and_no_finalization():
+    buffered = {k: v for k, v in os.environ.items() if k != "PYTHONUNBUFFERED"}     # (which unbuffers C's too)
     done = subprocess.run([sys.executable, "-c", LEAVING_A_FINISHED_PROCESS], capture_output=True, text=True,
-                          timeout=60)
+                          timeout=60, env=buffered)
     assert done.returncode == 3, done
-    assert done.stdout.splitlines() == ["buffered line", "atexit ran"], done.stdout
+    assert sorted(done.stdout.splitlines()) == ["C line", "atexit ran", "buffered line"], done.stdout
     assert done.stderr == "stderr line", done.stderr
     # the control: the same process ending normally is finalized
     normal = subprocess.run([sys.executable, "-c", LEAVING_A_FINISHED_PROCESS.replace("leave(3)", "")],
-                            capture_output=True, text=True, timeout=60)
-    assert normal.returncode == 0 and normal.stdout.splitlines()[-1] == "finalized", normal
+                            capture_output=True, text=True, timeout=60, env=buffered)
+    assert normal.returncode == 0 and "finalized" in normal.stdout.splitlines(), normal

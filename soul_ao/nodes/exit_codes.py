@@ -90,7 +90,8 @@ def arm_teardown_cut(watchdog_s: float = TEARDOWN_WATCHDOG_S, cut_s: float = TEA
 
 def leave(code: int) -> NoReturn:
     """End this process now with ``code``, without the interpreter's finalization: the atexit
-    callbacks run and stdout and stderr are flushed, then ``os._exit``.
+    callbacks run, Python's stdout and stderr and C's stdio buffers (rcutils logs through them) are
+    flushed, then ``os._exit``.
 
     For the main() of a node process once its ROS teardown is done (context shut down, its log
     written): the finalization left would only free memory, at a cost of 0.23-0.26 s of CPU per
@@ -105,4 +106,7 @@ def leave(code: int) -> NoReturn:
             stream.flush()
         except (OSError, ValueError):       # (closed, or its reader gone: nothing more to say)
             pass
+    import ctypes
+
+    ctypes.CDLL(None).fflush(None)
     os._exit(code)
