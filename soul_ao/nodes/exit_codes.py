@@ -1,14 +1,20 @@
 """Exit codes of the node processes, for the launchers (``soul-ao up``, :class:`soul_ao.nodes.graph.LoopGraph`),
-and the teardown cut that gives one of them.
+the teardown cut that gives one of them, and :func:`leave`, how a node process ends once its work is done.
 
 No ROS import here: a launcher reads these without rclpy.
 """
 
 from __future__ import annotations
 
+import atexit
 import faulthandler
 import math
+import os
 import signal
+import sys
+from typing import NoReturn
+
+from soul_ao.nodes.native_stacks import watch_native_stacks
 
 #: The run ended as asked (max_frames, or a stop signal): every frame published and acknowledged.
 FINISHED = 0
@@ -24,15 +30,20 @@ EXIT_WATCHDOG = 1
 #: alive, so the hang is inside rcl/rmw/Fast DDS. Before, a node exiting 1 (the exit watchdog) after
 #: its last frame failed 2 of 7 full test-suite runs, where the phase was not logged. The frames
 #: were all delivered; the peers see the node leave when its participant's lease ends. The cut is
-#: SIGALRM, whose handler is libc's ``_exit(signum)``: 14.
+#: SIGALRM, whose handler is libc's ``_exit(signum)``: 14. Cut 24 times more in a stress loop
+#: (bench/stress_teardown.py, 2026-12-22, the 2-core VM beside another graph's SCHED_FIFO nodes, load
+#: ~20): each in the interpreter's finalization, not in ROS (no Python frame, the main thread running,
+#: its CPU time growing 10-30 ms a second: starved); the 11 native dumps that finished there all show
+#: ``gc_collect_main``. Hence :func:`leave`.
 TEARDOWN_CUT = int(signal.SIGALRM)
 #: Exit codes of a node that finished its run (a launcher reports TEARDOWN_CUT as a warning).
 FINISHED_CODES = (FINISHED, TEARDOWN_CUT)
 #: Seconds the ROS teardown of a process whose work is complete may take before every thread's
-#: traceback goes to its log; TEARDOWN_CUT_S later it ends with TEARDOWN_CUT. Normal teardown takes
-#: 10-30 ms, the interpreter's exit up to ~2 s at load 9.
-TEARDOWN_WATCHDOG_S = 10.0
-TEARDOWN_CUT_S = 2.0
+#: Python traceback (faulthandler) and native stack (:mod:`soul_ao.nodes.native_stacks`) go to its
+#: log; TEARDOWN_CUT_S later it ends with TEARDOWN_CUT. Normal teardown takes 10-30 ms; a native
+#: dump takes ~0.6 s (py-spy), ~5 s (gdb) on an idle machine.
+TEARDOWN_WATCHDOG_S = 3.0
+TEARDOWN_CUT_S = 9.0
 
 
 def describe(code: int) -> str:
@@ -53,11 +64,13 @@ def describe(code: int) -> str:
 def arm_teardown_cut(watchdog_s: float = TEARDOWN_WATCHDOG_S, cut_s: float = TEARDOWN_CUT_S) -> bool:
     """Bound the ROS teardown of a process whose work is complete, whatever holds the GIL.
 
-    After ``watchdog_s`` faulthandler writes every thread's traceback to stderr (it needs no GIL);
-    ``cut_s`` later SIGALRM, whose handler is libc's ``_exit`` itself (no Python code runs, so a C
-    call that holds the GIL cannot stop it), ends the process with :data:`TEARDOWN_CUT` (the
-    signal's number). This also bounds the interpreter's own exit, where faulthandler is already
-    off. Any earlier faulthandler watchdog is replaced. Returns True once armed.
+    After ``watchdog_s`` faulthandler writes every thread's traceback to stderr (it needs no GIL)
+    and a watcher process started now writes every thread's native stack there (py-spy or gdb,
+    where installed: :func:`soul_ao.nodes.native_stacks.watch_native_stacks`); ``cut_s`` later
+    SIGALRM, whose handler is libc's ``_exit`` itself (no Python code runs, so a C call that holds
+    the GIL cannot stop it), ends the process with :data:`TEARDOWN_CUT` (the signal's number). This
+    also bounds the interpreter's own exit, where faulthandler is already off (the native watcher
+    still sees it). Any earlier faulthandler watchdog is replaced. Returns True once armed.
     """
     import ctypes
 
@@ -70,5 +83,30 @@ def arm_teardown_cut(watchdog_s: float = TEARDOWN_WATCHDOG_S, cut_s: float = TEA
         return True
     faulthandler.cancel_dump_traceback_later()
     faulthandler.dump_traceback_later(watchdog_s, exit=False)
+    watch_native_stacks(watchdog_s, "in its ROS teardown")
     signal.alarm(int(math.ceil(watchdog_s + cut_s)))
     return True
+
+
+def leave(code: int) -> NoReturn:
+    """End this process now with ``code``, without the interpreter's finalization: the atexit
+    callbacks run, Python's stdout and stderr and C's stdio buffers (rcutils logs through them) are
+    flushed, then ``os._exit``.
+
+    For the main() of a node process once its ROS teardown is done (context shut down, its log
+    written): the finalization left would only free memory, at a cost of 0.23-0.26 s of CPU per
+    loop node (measured on the 2-core VM: 0.012 s with ``os._exit``). Starved of CPU there (beside
+    a real-time graph whose SCHED_FIFO processes took most of both cores, load ~20), it took up to
+    14 s of wall time, and 24 of 132 node exits were cut (exit 14): the cut counted the
+    interpreter's exit, not a ROS hang (see :data:`TEARDOWN_CUT`).
+    """
+    atexit._run_exitfuncs()
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):       # (closed, or its reader gone: nothing more to say)
+            pass
+    import ctypes
+
+    ctypes.CDLL(None).fflush(None)
+    os._exit(code)
