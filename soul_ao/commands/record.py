@@ -17,4 +17,4 @@ def main(args: argparse.Namespace) -> int:
     from soul_ao.nodes.recorder import main as recorder_main
     from soul_ao.nodes.recorder import recorder_argv
 
-    return recorder_main(["soul-ao record", *recorder_argv(args)])
+    return recorder_main(["soul-ao record", *recorder_argv(args)])      # (it ends the process, as a node does)

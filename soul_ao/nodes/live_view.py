@@ -43,7 +43,7 @@ import signal
 import sys
 import time
 from dataclasses import dataclass, field
-from typing import Any, Sequence
+from typing import Any, NoReturn, Sequence
 
 from soul_ao.errors import ParameterError, ShapeError, SoulAOError
 from soul_ao.live_messages import (DEFAULT_HISTOGRAM_BINS, DEFAULT_TOPICS, FLOAT32_MULTI_ARRAY, FORCES_TOPIC,
@@ -459,8 +459,8 @@ def options_from_node(node: Any) -> LiveViewOptions:
     return options
 
 
-def main(args: Sequence[str] | None = None) -> int:
-    """Entry point of ``ros2 run soul_ao live_view``; returns the exit code."""
+def main(args: Sequence[str] | None = None) -> NoReturn:
+    """Entry point of ``ros2 run soul_ao live_view``; ends the process with the exit code."""
     from rclpy.utilities import remove_ros_args
 
     from soul_ao.nodes.base import DEFAULT_NAMESPACE
@@ -488,7 +488,7 @@ def main(args: Sequence[str] | None = None) -> int:
         finally:
             if view is not None:
                 view.close()
-    return code
+    exit_codes.leave(code)      # ROS is shut down: no interpreter finalization (see leave)
 
 
 if __name__ == "__main__":

@@ -63,7 +63,7 @@ import time
 from dataclasses import dataclass, field
 from datetime import datetime
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, NoReturn, Sequence
 
 import yaml
 
@@ -628,8 +628,8 @@ def options_from_node(node: Any) -> RecorderOptions:
     return opts
 
 
-def main(args: Sequence[str] | None = None) -> int:
-    """Entry point of ``ros2 run soul_ao recorder``; returns (and exits with) the exit code."""
+def main(args: Sequence[str] | None = None) -> NoReturn:
+    """Entry point of ``ros2 run soul_ao recorder`` (and of ``soul-ao record``): ends the process with the exit code."""
     from rclpy.utilities import remove_ros_args
 
     from soul_ao.nodes.one_node import one_node, parameter_overrides
@@ -666,7 +666,7 @@ def main(args: Sequence[str] | None = None) -> int:
         except SoulAOError as err:
             print(f"recorder: error: {err}", file=sys.stderr, flush=True)
             code = 2
-    return code
+    exit_codes.leave(code)      # ROS is shut down and the bag closed: no interpreter finalization (see leave)
 
 
 if __name__ == "__main__":
