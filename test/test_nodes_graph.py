@@ -294,7 +294,7 @@ def test_killed_node_restarts_and_rejoins_bad_messages_are_refused_and_sigusr1_s
         while time.monotonic() < deadline and "in run_nodes" not in graph.log("controller"):
             time.sleep(0.1)
         assert re.search(r"Current thread 0x[0-9a-f]+ \(most recent call first\):\n(  File .*\n)*"
-                         r"  File \".*soul_ao/nodes/base\.py\", line \d+ in run_nodes", graph.log("controller"))
+                         r"  File \".*soul_ao/nodes/node_process\.py\", line \d+ in run_nodes", graph.log("controller"))
         assert monitor.wait_for("slopes", monitor.count("slopes") + 20, 30), graph.log("controller")
         assert not graph.poll()
 

@@ -30,33 +30,29 @@ Every node is a thin adapter over one stage of :mod:`soul_ao.stages`. This modul
 - ``loop_events`` (:data:`EVENTS_QOS`) and ``loop_diagnostics`` (:data:`DIAGNOSTICS_QOS`): ``std_msgs/String`` holding one JSON object each
   (see :func:`event_message`); diagnostics once a second: frames, rate, missed/late frames, refused
   messages, processing time per frame (median, p99 in ms);
-- :func:`run_node`: the ``main()`` of every node (EventsExecutor, clean shutdown on SIGINT/SIGTERM,
-  ``--help``, one BLAS thread); a node started without ``-r __ns:=`` sits in :data:`DEFAULT_NAMESPACE`.
+- :data:`DEFAULT_NAMESPACE`, where a node started without ``-r __ns:=`` sits.
+
+The ``main()`` of a node's process (executor, signals, leaving) is :mod:`soul_ao.nodes.node_process`.
 """
 
 from __future__ import annotations
 
 import copy
-import faulthandler
 import json
-import signal
-import sys
 import time
 from collections import deque
 from collections.abc import Callable, Sequence
-from typing import Any, NoReturn
+from typing import Any
 
 import numpy as np
 
 from soul_ao.config import SoulConfig, load_config
 from soul_ao.errors import NonFiniteError, ShapeError, SoulAOError
 from soul_ao.frame_messages import HISTORY_FRAMES, decode_frames, encode_cdr, history_depth
-from soul_ao.nodes import exit_codes, scheduling
+from soul_ao.nodes import scheduling
 from soul_ao.nodes.pacing import PACING_MODES
 from soul_ao.nodes.intra_process import IntraProcessBus, LocalSubscription
-from soul_ao.nodes.parent_watch import PARENT_DEATH_SIGNAL, end_with_parent
 
-import rclpy
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
 from rclpy.duration import Duration
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy_impl
@@ -87,12 +83,6 @@ DIAGNOSTICS_TOPIC = "loop_diagnostics"
 #: Namespace of a loop node started without ``-r __ns:=`` (a remap still wins).
 DEFAULT_NAMESPACE = "/soul"
 DIAGNOSTICS_PERIOD_S = 1.0
-#: Seconds a node keeps its writers after max_frames, for readers that matched late: Fast DDS
-#: announces a participant every 3 s, and a reader whose first discovery answers were dropped (a
-#: busy machine) matches at the next announcement; it then still gets the history (transient-local).
-FINISH_LINGER_S = 3.0
-#: Seconds a node may take to leave once it stops spinning (linger, acknowledgements, teardown).
-EXIT_WATCHDOG_S = 30.0
 
 
 def event_message(payload: dict[str, Any]) -> String:
@@ -487,152 +477,3 @@ class FrameBuffer:
             store = self.data[n]
             for old in [f for f in store if f < frame]:
                 del store[old]
-
-
-def run_node(node_class: type[LoopNode], args: Sequence[str] | None = None) -> int:
-    """``main()`` of a loop node: init, build, spin (EventsExecutor) until max_frames or a signal.
-
-    SIGINT/SIGTERM, or the death of the launcher (:mod:`soul_ao.nodes.parent_watch`), end the
-    spinning at the next frame boundary; the node then publishes its partly
-    filled telemetry batches and waits for its readers (a recorder) to acknowledge them, so a run
-    stopped by Ctrl-C loses no telemetry. A second signal leaves at once. Leaving is bounded
-    (:data:`EXIT_WATCHDOG_S`, to the process's end); SIGUSR1 writes every thread's traceback to the
-    node's stderr (its log) and the node runs on. Once ROS is shut down the process ends with its
-    exit code at once, without the interpreter's finalization (:func:`soul_ao.nodes.exit_codes.leave`).
-
-    ``-h``/``--help`` before ``--ros-args`` prints the node's parameters, topics and defaults
-    (:mod:`soul_ao.nodes.node_help`) and returns 0 without starting ROS.
-    """
-    argv = list(sys.argv if args is None else args)
-    user_args = argv[1:argv.index("--ros-args")] if "--ros-args" in argv else argv[1:]
-    if "-h" in user_args or "--help" in user_args:
-        from soul_ao.nodes.node_help import node_help
-        print(node_help(node_class))
-        return 0
-    return run_nodes([node_class], argv)
-
-
-def run_nodes(node_classes: Sequence[type[LoopNode]], args: Sequence[str] | None = None, *,
-              with_recorder: bool = False) -> NoReturn:
-    """Several loop nodes composed in one process: one system built once and shared (each stage
-    uses its own part of it, as in :class:`soul_ao.loop.LockstepLoop`), one executor; otherwise as
-    :func:`run_node`, which is the one-node case. ``with_recorder``: the recorder joins them
-    (:mod:`soul_ao.nodes.composed_recorder`): it gets this process's messages without DDS, and
-    closes its bag once the loop nodes have published their last frame.
-
-    BLAS is limited to one thread (:func:`soul_ao.threads.limit_blas_threads`, at run time: numpy is
-    already imported here, so ``OPENBLAS_NUM_THREADS`` would come too late) before anything is
-    computed, so that a node gives the same bits however it was started.
-    """
-    from soul_ao.threads import limit_blas_threads
-    limit_blas_threads()
-    from rclpy.executors import ExternalShutdownException
-    from rclpy.experimental import EventsExecutor
-    from rclpy.signals import SignalHandlerOptions
-
-    rclpy.init(args=list(sys.argv if args is None else args), signal_handler_options=SignalHandlerOptions.NO)
-    stop_signal: list[int] = []
-
-    def on_signal(signum: int, _frame: Any) -> None:
-        if stop_signal:
-            raise KeyboardInterrupt
-        stop_signal.append(signum)
-
-    signal.signal(signal.SIGINT, on_signal)
-    signal.signal(signal.SIGTERM, on_signal)
-    end_with_parent(lambda: _launcher_gone(node_classes, stop_signal))     # (stops as on SIGTERM)
-    faulthandler.register(signal.SIGUSR1, all_threads=True)    # kill -USR1: where is it now (into its log)
-    nodes: list[LoopNode] = []
-    recorder = None
-    executor = None
-    code = exit_codes.FINISHED
-    watchdog = False
-    try:
-        bus = IntraProcessBus() if len(node_classes) > 1 or with_recorder else None
-        if with_recorder:
-            bus.expect_recorder()
-        for node_class in node_classes:
-            nodes.append(node_class(system=nodes[0].system if nodes else None, bus=bus))
-        if bus is not None:
-            bus.connect()
-        if with_recorder:
-            from soul_ao.nodes.composed_recorder import ComposedRecorder
-            recorder = ComposedRecorder(bus)
-        nodes[0].get_logger().info(apply_process_scheduling(nodes))
-        executor = EventsExecutor()
-        for node in nodes:
-            executor.add_node(node)
-            node.start_timers()
-        if recorder is not None:
-            recorder.start(nodes[0])
-        if bus is not None:
-            bus.start(executor)
-        while not stop_signal and (waiting := [n for n in nodes if not n.finished.done()]):
-            # (with a timeout: without one, Kilted's EventsExecutor busy-waits)
-            executor.spin_until_future_complete(waiting[0].finished, timeout_sec=0.2)
-        watchdog = _arm_exit_watchdog()
-        if not stop_signal:
-            # Stay a moment after the last frame: an observer whose reader matched these nodes'
-            # writers late (discovery is asynchronous) still gets the history (transient-local).
-            time.sleep(FINISH_LINGER_S)
-        for node in nodes:
-            node.flush_telemetry()                  # (nothing left after max_frames)
-            node.wait_all_acked(timeout_s=1.0 if stop_signal else 2.0)
-        if recorder is not None:                    # (the last events came by DDS: its readers drain them)
-            if not recorder.close():
-                code = exit_codes.ERROR
-        nodes[0].get_logger().info("run complete: every frame published; leaving ROS")
-        watchdog = exit_codes.arm_teardown_cut()
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except SoulAOError as err:
-        names = ", ".join(c.NODE_NAME for c in node_classes)
-        print(f"{names}: error: {err}", file=sys.stderr)
-        code = exit_codes.ERROR
-    finally:
-        watchdog = watchdog or _arm_exit_watchdog()
-        if recorder is not None:
-            if not recorder.close():                # (a no-op once closed above)
-                code = exit_codes.ERROR
-        if executor is not None:
-            executor.shutdown()
-        if recorder is not None:
-            recorder.destroy()
-        for node in nodes:
-            node.destroy_node()
-        rclpy.try_shutdown()
-    # run_nodes is the main() of its process: it leaves here, skipping the interpreter's finalization
-    # (see exit_codes.leave); the watchdog stays armed until then.
-    exit_codes.leave(code)
-
-
-def _launcher_gone(node_classes: Sequence[type[LoopNode]], stop_signal: list[int]) -> None:
-    """The process that started these nodes died (:mod:`soul_ao.nodes.parent_watch`): stop as on SIGTERM."""
-    if not stop_signal:
-        names = ", ".join(c.NODE_NAME for c in node_classes)
-        print(f"{names}: the launcher (parent process) is gone: stopping", file=sys.stderr, flush=True)
-        stop_signal.append(int(PARENT_DEATH_SIGNAL))
-
-
-def apply_process_scheduling(nodes: Sequence[LoopNode]) -> str:
-    """Real-time scheduling of this process from its nodes' ``rt_priority`` (the highest) and ``cpus``
-    (their union); one line saying what was done, or why the OS did not permit it."""
-    priority = max(n.rt_priority for n in nodes)
-    cpus = sorted({c for n in nodes for c in n.cpus})
-    return f"scheduling: {scheduling.apply_scheduling(priority, cpus)}"
-
-
-def _arm_exit_watchdog() -> bool:
-    """Bound the time left to the process: after :data:`EXIT_WATCHDOG_S` a C-level watchdog writes
-    every thread's traceback (to the node's log) and ends the process with exit code 1.
-
-    Armed from the last frame until the run is complete (linger, acknowledgements); then
-    :func:`soul_ao.nodes.exit_codes.arm_teardown_cut` takes over. The hang this watchdog was made
-    for was found with the traceback it writes: see :data:`soul_ao.nodes.exit_codes.TEARDOWN_CUT`."""
-    faulthandler.dump_traceback_later(EXIT_WATCHDOG_S, exit=True)
-    return True
-
-
-def install_sigterm_as_interrupt() -> None:
-    """Make SIGTERM raise KeyboardInterrupt (for processes that are not rclpy-signal-handled)."""
-    signal.signal(signal.SIGTERM, lambda *_: (_ for _ in ()).throw(KeyboardInterrupt()))

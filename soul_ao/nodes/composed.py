@@ -21,7 +21,7 @@ import sys
 
 from soul_ao.errors import SoulAOError
 from soul_ao.nodes.asm import AsmNode
-from soul_ao.nodes.base import run_nodes
+from soul_ao.nodes.node_process import run_nodes
 from soul_ao.nodes.controller import ControllerNode
 from soul_ao.nodes.turbulence_source import TurbulenceSourceNode
 from soul_ao.nodes.wfs_camera import WfsCameraNode

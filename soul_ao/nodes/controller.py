@@ -41,7 +41,8 @@ from typing import Any
 import numpy as np
 
 from soul_ao.errors import ParameterError
-from soul_ao.nodes.base import LoopNode, run_node
+from soul_ao.nodes.base import LoopNode
+from soul_ao.nodes.node_process import run_node
 from soul_ao.physics.controller import load_profile, validate_gains
 from soul_ao.physics.controller import per_mode as _per_mode
 from soul_ao.stages import ControllerStage

@@ -1,7 +1,7 @@
 """``--help`` of the loop node executables: parameters (type, default), topics in and out, pacing.
 
 ``ros2 run soul_ao <node> --help`` (or ``python -m soul_ao.nodes.<node> --help``) prints this and
-exits 0 without initialising ROS (see :func:`soul_ao.nodes.base.run_node`). The defaults are those
+exits 0 without initialising ROS (see :func:`soul_ao.nodes.node_process.run_node`). The defaults are those
 of the built-in configuration (``config/soul.yaml``); the ``config_file`` and ``overrides``
 parameters change them. docs/interface.md is the full contract; this is its summary per node.
 """

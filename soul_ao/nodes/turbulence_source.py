@@ -52,7 +52,8 @@ from rcl_interfaces.msg import ParameterDescriptor
 
 from soul_ao.errors import ParameterError
 from soul_ao.frame_messages import history_depth
-from soul_ao.nodes.base import LoopNode, run_node
+from soul_ao.nodes.base import LoopNode
+from soul_ao.nodes.node_process import run_node
 from soul_ao.stages import TurbulenceFrame, TurbulenceStage, needs_opd_map
 
 #: The loop's array topics (images apart), each of which a recorder must read before frame 0.

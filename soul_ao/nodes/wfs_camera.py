@@ -32,7 +32,8 @@ import numpy as np
 
 from soul_ao.errors import ParameterError
 from soul_ao.frame_messages import history_depth
-from soul_ao.nodes.base import FrameBuffer, LoopNode, run_node
+from soul_ao.nodes.base import FrameBuffer, LoopNode
+from soul_ao.nodes.node_process import run_node
 from soul_ao.stages import TurbulenceFrame, WfsStage
 
 
