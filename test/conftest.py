@@ -4,6 +4,7 @@ the Fast DDS shared-memory files that node processes killed by the tests leave i
 from __future__ import annotations
 
 import os
+import signal
 import time
 
 import pytest
@@ -16,6 +17,11 @@ from soul_ao.physics.calibration import CalibrationCache
 from soul_ao.threads import limit_blas_threads
 
 limit_blas_threads()      # as the loop processes run: one BLAS thread (bit-identical comparisons)
+# The processes the tests start get SIGHUP's default action, as from a terminal: run under `nohup`,
+# they would inherit SIGHUP ignored, and a node with SIGHUP ignored outlives its launcher on purpose
+# (soul_ao.nodes.parent_watch), which the tests of a launcher's death would take for a failure.
+# test_parent_watch.py starts its own nohup case.
+signal.signal(signal.SIGHUP, signal.SIG_DFL)
 
 
 @pytest.fixture(scope="session")
