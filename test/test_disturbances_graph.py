@@ -16,8 +16,7 @@ import pytest
 pytest.importorskip("rclpy")
 
 from soul_ao.nodes.graph import LoopGraph, LoopMonitor  # noqa: E402
-from soul_ao.nodes.ros_env import unique_domain_id  # noqa: E402
-from graph_support import calibration_cache, lockstep_reference  # noqa: E402
+from graph_support import calibration_cache, domain, lockstep_reference  # noqa: E402
 
 DISTURBED = ("wfs.n_subapertures=20", "wfs.pupil_separation_subap=24", "wfs.detector_pixels=60",
              "modes.n_modes=150", "controller.n_controlled=120",
@@ -33,7 +32,7 @@ def test_lockstep_graph_with_disturbances_is_bit_identical_to_the_in_process_loo
     os.environ["OPENBLAS_NUM_THREADS"] = "1"
     with calibration_cache(tmp_path / "cache", DISTURBED) as env:
         reference = lockstep_reference(DISTURBED, N_FRAMES)
-        d = unique_domain_id(503)
+        d = domain()
         with LoopMonitor(TOPICS, domain_id=d, namespace="/soul_disturbed") as monitor:
             with LoopGraph(overrides=DISTURBED, domain_id=d, max_frames=N_FRAMES, env=env, observers=1,
                            namespace="/soul_disturbed") as graph:

@@ -291,6 +291,35 @@ def test_respawn_restarts_a_killed_controller_from_zero_state_the_loop_closes_ag
     assert strehl.data[-50:, 0].mean() > 0.3, strehl.data[-50:, 0]
 
 
+def test_a_respawned_controller_holds_its_first_frame_until_the_recorder_reads_it(env, tmp_path):
+    """The recorder stopped (SIGSTOP) while the killed controller is respawned cannot match the new
+    controller's writers: the new controller holds its first frame until it does
+    (``wait_for_recorder``), the lock-step loop waits with it, and once the recorder goes on the bag
+    lacks no frame but the few in flight at the kill. (A controller that ran on would take the loop
+    through frames the stopped recorder never gets: each writer keeps only its last 100.)"""
+    n_frames = 2000
+    with running(env, tmp_path, "--record", "--respawn", "--frames", str(n_frames), *LOCKSTEP) as (up, pids):
+        up.frame(120, above=60)
+        os.kill(pids["recorder"], signal.SIGSTOP)
+        try:
+            os.kill(pids["controller"], signal.SIGKILL)
+            up.wait_for(r"^soul-ao up: node controller DIED .* respawned", 60, "err")
+            held = up.wait_for(r"^frame\s+\d+.*controller: respawned", 60).end()
+            time.sleep(8.0)         # the new controller started meanwhile (a few s), and is held
+            # lock-step and held: the loop stands where the kill left it (no status line past it)
+            stood = [int(f) for f in re.findall(r"^frame\s+(\d+)\s+\d+ frames/s", up.out.read_text()[held:], re.M)]
+        finally:
+            os.kill(pids["recorder"], signal.SIGCONT)
+        code = up.leave(180)
+    out = up.text()
+    assert code == 0, out
+    assert f"done: {n_frames} frames" in out
+    bag = the_bag(tmp_path)
+    rows = assert_bag_holds_every_frame(bag, lockstep=True, killed=CONTROLLER_TOPICS)
+    assert all(rows[t]["last_frame"] == n_frames - 1 for t in LOOP_TOPICS if t != "actuator_positions"), rows
+    assert stood and max(stood) - min(stood) <= IN_FLIGHT_FRAMES, stood
+
+
 # --- a full disk ----------------------------------------------------------------------------------
 @pytest.fixture
 def small_disk(tmp_path):

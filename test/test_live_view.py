@@ -19,8 +19,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from graph_support import calibration_cache
-from soul_ao.nodes.ros_env import ros_environment, unique_domain_id
+from graph_support import calibration_cache, domain
+from soul_ao.nodes.ros_env import ros_environment
 
 graph = pytest.importorskip("soul_ao.nodes.graph")
 pytest.importorskip("foxglove")
@@ -37,17 +37,17 @@ START_TIMEOUT_S = 60
 @pytest.fixture(scope="module")
 def live(tmp_path_factory):
     """(graph, monitor, client, namespace, domain) of a lock-step graph running until the module ends."""
-    domain = unique_domain_id(43)
+    domain_id = domain()
     ns = f"/live{os.getpid()}"
     with calibration_cache(tmp_path_factory.mktemp("calibration"), OVERRIDES) as env:
         # (the monitor counts as an observer: frame 0 waits for it, for it to have every frame; the
         # writers keep only the last 100 frames for a reader that matches late)
-        loop = graph.LoopGraph(overrides=OVERRIDES, pacing="lockstep", domain_id=domain, namespace=ns, env=env,
+        loop = graph.LoopGraph(overrides=OVERRIDES, pacing="lockstep", domain_id=domain_id, namespace=ns, env=env,
                                observers=1)
         loop.add_node("live_view", parameters={"port": 0, "rate_hz": RATE_HZ})
         with graph.LoopMonitor(["strehl", "residual_modes", "mirror_opd", "turbulence_modes", "actuator_forces"],
                                namespace=ns,
-                               domain_id=domain) as monitor, \
+                               domain_id=domain_id) as monitor, \
                 loop:
             port = None
             deadline = time.monotonic() + START_TIMEOUT_S
@@ -58,7 +58,7 @@ def live(tmp_path_factory):
             assert port, f"live_view did not start: {loop.poll()}\n{loop.log('live_view')[-2000:]}"
             with FoxgloveClient(f"ws://127.0.0.1:{port}") as client:
                 client.port = port
-                yield loop, monitor, client, ns, domain
+                yield loop, monitor, client, ns, domain_id
 
 
 def _frames(client, topic, decode):
@@ -129,7 +129,7 @@ def test_three_topics_arrive_decimated_with_the_loop_s_frames(live):
 def test_parameters_set_through_the_live_view_reach_the_node_and_a_bad_one_is_refused(live):
     from soul_ao.nodes.param_client import ParamClient
 
-    loop, _, client, ns, domain = live
+    loop, _, client, ns, domain_id = live
     name = f"{ns}/controller.gain_scale"
     assert client.wait(lambda: f"{ns}/loop_events" in client.channels, START_TIMEOUT_S)
     client.subscribe([f"{ns}/loop_events"])
@@ -137,7 +137,7 @@ def test_parameters_set_through_the_live_view_reach_the_node_and_a_bad_one_is_re
     assert listed[name] == 1.0 and f"{ns}/asm.force_limit_n" in listed and f"{ns}/wfs_camera.magnitude_r" in listed
 
     assert client.set_parameters({name: 0.5}) == {name: 0.5}
-    with ParamClient(f"{ns}/controller", domain_id=domain) as direct:          # the node itself says so
+    with ParamClient(f"{ns}/controller", domain_id=domain_id) as direct:          # the node itself says so
         assert direct.get(["gain_scale"]) == {"gain_scale": 0.5}
 
     def took_effect():
@@ -159,7 +159,7 @@ def test_parameters_set_through_the_live_view_reach_the_node_and_a_bad_one_is_re
     import json
     client.ws.send(json.dumps({"op": "subscribeParameterUpdates", "parameterNames": [name]}))
     client.pump(0.5)
-    with ParamClient(f"{ns}/controller", domain_id=domain) as direct:
+    with ParamClient(f"{ns}/controller", domain_id=domain_id) as direct:
         assert direct.get(["gain_scale"]) == {"gain_scale": 0.5}
         assert direct.set({"gain_scale": 0.25}) == [("gain_scale", True, "")]
     assert client.wait(lambda: any(p["name"] == name and p.get("value") == 0.25
@@ -168,7 +168,7 @@ def test_parameters_set_through_the_live_view_reach_the_node_and_a_bad_one_is_re
 
 
 def _run_live_view(*args: str, timeout_s: float = 60) -> subprocess.CompletedProcess:
-    env = {**ros_environment(unique_domain_id(47)), "OPENBLAS_NUM_THREADS": "1"}
+    env = {**ros_environment(domain()), "OPENBLAS_NUM_THREADS": "1"}
     return subprocess.run([sys.executable, "-m", "soul_ao.nodes.live_view", *args, "--ros-args", "-r",
                            f"__ns:=/live_err{os.getpid()}"], env=env, capture_output=True, text=True, timeout=timeout_s)
 
@@ -189,7 +189,7 @@ def test_up_view_serves_the_loop_and_stops_with_it(tmp_path):
     from foxglove_client import FoxgloveClient as Client
 
     with calibration_cache(tmp_path / "calibration", OVERRIDES) as cache:
-        env = {**ros_environment(unique_domain_id(53)), **cache}
+        env = {**ros_environment(domain()), **cache}
         cmd = [sys.executable, "-m", "soul_ao.cli", "up", "--view", "--view-port", "0", "--view-rate", "5",
                "--namespace", f"/live_up{os.getpid()}", *[a for o in OVERRIDES for a in ("--set", o)]]
         bad = subprocess.run([*cmd, "--view-rate", "0"], env=env, capture_output=True, text=True, timeout=60)

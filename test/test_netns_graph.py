@@ -15,7 +15,8 @@ import contextlib
 import os
 
 from netns_support import UDP_ONLY_ENV, discovery_server, namespace_pair, netns_unavailable, start_monitor
-from soul_ao.nodes.ros_env import ros_environment, unique_domain_id
+from graph_support import domain
+from soul_ao.nodes.ros_env import ros_environment
 from test_nodes_graph import N_FRAMES, SMALL, TOPICS, cache_env, reference  # noqa: F401  (fixtures)
 
 graph = pytest.importorskip("soul_ao.nodes.graph")
@@ -30,7 +31,7 @@ HOST_B = ("controller", "asm")
 def test_lockstep_graph_over_two_namespaces_is_bit_identical(cache_env, reference, tmp_path, discovery):  # noqa: F811
     """``multicast``: peers found by multicast over the veth; ``server``: no multicast route (as on a
     network that does not carry it), peers found through a Fast DDS discovery server in namespace a."""
-    domain = unique_domain_id(77)
+    domain_id = domain()
     out = tmp_path / "monitor.npz"
     with namespace_pair(multicast=discovery == "multicast") as pair, \
             (discovery_server(pair, 11811 + os.getpid() % 1000) if discovery == "server"
@@ -38,11 +39,11 @@ def test_lockstep_graph_over_two_namespaces_is_bit_identical(cache_env, referenc
         env = {**cache_env, **UDP_ONLY_ENV, **server_env}
         prefix = {**{n: pair.prefix(pair.a) for n in HOST_A}, **{n: pair.prefix(pair.b) for n in HOST_B}}
         tx0 = pair.tx_bytes(pair.a, pair.veth_a)
-        monitor = start_monitor(TOPICS, N_FRAMES, out, namespace="/soul", domain_id=domain,
-                                env={**ros_environment(domain), **env}, prefix=pair.prefix(pair.b))
+        monitor = start_monitor(TOPICS, N_FRAMES, out, namespace="/soul", domain_id=domain_id,
+                                env={**ros_environment(domain_id), **env}, prefix=pair.prefix(pair.b))
         try:
             assert monitor.stdout.readline().strip() == "subscribed"
-            loop = graph.LoopGraph(overrides=SMALL, pacing="lockstep", domain_id=domain, max_frames=N_FRAMES,
+            loop = graph.LoopGraph(overrides=SMALL, pacing="lockstep", domain_id=domain_id, max_frames=N_FRAMES,
                                    observers=1, env=env, launch_prefix=prefix)
             with loop:
                 finished = loop.wait(120, graph.LOOP_NODES)

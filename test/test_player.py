@@ -14,7 +14,7 @@ import pytest
 
 from soul_ao.bag.cdr import encode_frame
 from soul_ao.bag.writer import BagWriter
-from soul_ao.nodes.ros_env import unique_domain_id
+from graph_support import domain
 from test_recorder_support import processes, ros_env, start, wait_line
 
 N_MSG = 100
@@ -64,7 +64,7 @@ def bag(tmp_path_factory) -> tuple[Path, list[bytes]]:
 
 def test_player_republishes_identical_bytes_with_timing_and_rate(bag, tmp_path: Path) -> None:
     path, payloads = bag
-    env = ros_env(unique_domain_id(21))
+    env = ros_env(domain())
     out = tmp_path / "received.pkl"
     with processes() as procs:
         sub = start([sys.executable, "-c", SUBSCRIBER, str(out), str(2 * N_MSG), TOPIC], env)
@@ -103,7 +103,7 @@ def test_player_loop_replays_the_bag_again_and_again_until_stopped(bag, tmp_path
     """``--loop``: pass after pass, the same bytes in the same order (2.5 passes seen by a subscriber),
     until SIGINT; the report counts the passes and every message published."""
     path, payloads = bag
-    env = ros_env(unique_domain_id(23))
+    env = ros_env(domain())
     out = tmp_path / "received.pkl"
     n = 5 * N_MSG // 2
     with processes() as procs:
@@ -129,7 +129,7 @@ def test_player_loop_replays_the_bag_again_and_again_until_stopped(bag, tmp_path
 
 
 def test_player_bad_bag_exit_2(tmp_path: Path) -> None:
-    env = ros_env(unique_domain_id(22))
+    env = ros_env(domain())
     with processes() as procs:
         p = start([sys.executable, "-m", "soul_ao.nodes.player", str(tmp_path / "missing")], env)
         procs.append(p)

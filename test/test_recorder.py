@@ -11,7 +11,7 @@ import pytest
 import yaml
 
 from bag_validate import assert_doctor_clean
-from soul_ao.nodes.ros_env import unique_domain_id
+from graph_support import domain
 from test_recorder_support import (
     FAKE_TOPICS,
     expected_array,
@@ -34,7 +34,7 @@ FLOAT_TYPE = "std_msgs/msg/Float32MultiArray"
 def live_bag(tmp_path_factory) -> tuple[Path, str]:
     """A bag recorded from the fake loop at 1 kHz for 3 s (3 topics, 672 / 6400 / 500 floats); recorder stdout."""
     bag = tmp_path_factory.mktemp("live") / "soul_live"
-    env = ros_env(unique_domain_id(11))
+    env = ros_env(domain())
     with processes() as procs:
         rec = start_recorder(procs, env, "-o", str(bag))
         pub = start(fake_loop_cmd(N_FRAMES, RATE_HZ), env)
@@ -126,7 +126,7 @@ def test_sigkill_leaves_repairable_bag_losing_at_most_last_chunk(tmp_path: Path)
 
     bag = tmp_path / "killed"
     chunk = 256 * 1024
-    env = ros_env(unique_domain_id(12))
+    env = ros_env(domain())
     with processes() as procs:
         rec = start_recorder(procs, env, "-o", str(bag), "--chunk-size", str(chunk), "--compression", "zstd",
                              "--max-bag-size", str(512 * 1024))
@@ -155,7 +155,7 @@ def test_sigkill_leaves_repairable_bag_losing_at_most_last_chunk(tmp_path: Path)
 def test_unwritable_path_is_reported_at_once(tmp_path: Path) -> None:
     blocker = tmp_path / "file"
     blocker.write_text("not a directory")
-    env = ros_env(unique_domain_id(13))
+    env = ros_env(domain())
     with processes() as procs:
         rec = start(recorder_cmd("-o", str(blocker / "bag")), env)
         procs.append(rec)
@@ -168,7 +168,7 @@ def test_unwritable_path_is_reported_at_once(tmp_path: Path) -> None:
 def test_full_disk_stops_recorder_with_message(tmp_path: Path) -> None:
     """A 2 MB file-size limit (RLIMIT_FSIZE: writes then fail with EFBIG, as on a full disk)."""
     bag = tmp_path / "full"
-    env = ros_env(unique_domain_id(14))
+    env = ros_env(domain())
 
     def limit() -> None:
         resource.setrlimit(resource.RLIMIT_FSIZE, (2 * 1024 * 1024, 2 * 1024 * 1024))
@@ -187,10 +187,10 @@ def test_recorder_serves_its_parameters_read_only(tmp_path: Path) -> None:
     from soul_ao.nodes.param_client import ParamClient
 
     bag = tmp_path / "params"
-    domain = unique_domain_id(17)
+    domain_id = domain()
     with processes() as procs:
-        rec = start_recorder(procs, ros_env(domain), "-o", str(bag), "--qos-depth", "1234")
-        with ParamClient("/recorder", domain_id=domain) as client:
+        rec = start_recorder(procs, ros_env(domain_id), "-o", str(bag), "--qos-depth", "1234")
+        with ParamClient("/recorder", domain_id=domain_id) as client:
             assert client.get(["output", "qos_depth"]) == {"output": str(bag), "qos_depth": 1234}
             [(name, accepted, reason)] = client.set({"qos_depth": 5}, check=False)      # the node answers
         assert (name, accepted) == ("qos_depth", False) and "read-only" in reason.lower(), reason

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import yaml
 
-from soul_ao.nodes.ros_env import unique_domain_id
+from graph_support import domain
 from test_recorder_support import processes, ros_env, start_recorder, stop_recorder
 
 graph = pytest.importorskip("soul_ao.nodes.graph")
@@ -36,13 +36,13 @@ def graph_bag(tmp_path_factory) -> tuple[Path, str]:
     finally:
         mp.undo()
     bag = tmp_path_factory.mktemp("graph") / "soul_graph"
-    domain = unique_domain_id(31)
-    env = ros_env(domain)
+    domain_id = domain()
+    env = ros_env(domain_id)
     env["SOUL_AO_CACHE"] = str(cache)
     with processes() as procs:
         rec = start_recorder(procs, env, "-o", str(bag))
         # the recorder runs apart here: hold the loop until it subscribes (LoopGraph(with_recorder) does this)
-        loop = graph.LoopGraph(overrides=OVERRIDES, pacing="lockstep", domain_id=domain, max_frames=N_FRAMES,
+        loop = graph.LoopGraph(overrides=OVERRIDES, pacing="lockstep", domain_id=domain_id, max_frames=N_FRAMES,
                                env={"SOUL_AO_CACHE": str(cache)},
                                node_parameters={"turbulence_source": {"wait_for_subscribers": 2,
                                                                      "wait_for_recorder": True}})

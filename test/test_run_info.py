@@ -147,10 +147,10 @@ SKIPPING_PUBLISHER = textwrap.dedent("""
 
 def test_recorder_says_frames_were_never_published_not_lost(tmp_path) -> None:
     """Defect 4, end to end: a node that skips frames 20..29 is not data loss, and the recorder says so."""
-    from soul_ao.nodes.ros_env import unique_domain_id
+    from graph_support import domain
     from test_recorder_support import processes, ros_env, start, start_recorder, wait_line
 
-    env = ros_env(unique_domain_id(71))
+    env = ros_env(domain())
     bag = tmp_path / "skipped"
     with processes() as procs:
         rec = start_recorder(procs, env, "-o", str(bag))

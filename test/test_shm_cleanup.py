@@ -58,9 +58,10 @@ def _shm_transport() -> bool:
 @pytest.mark.skipif(not SHM_DIR.is_dir(), reason="no /dev/shm")
 @pytest.mark.skipif(not _shm_transport(), reason="FASTDDS_BUILTIN_TRANSPORTS leaves out shared memory")
 def test_files_of_a_killed_node_are_removed_and_a_live_nodes_kept() -> None:
-    from soul_ao.nodes.ros_env import ros_environment, unique_domain_id
+    from graph_support import domain
+    from soul_ao.nodes.ros_env import ros_environment
 
-    env = ros_environment(unique_domain_id(37))
+    env = ros_environment(domain())
     tracker = ShmTracker(period_s=0.1).start()
     killed = _start(env)
     live = _start(env)

@@ -17,9 +17,9 @@ import pytest
 pytest.importorskip("rclpy")
 
 from soul_ao.config import load_config  # noqa: E402
-from soul_ao.nodes.ros_env import ros_environment, unique_domain_id  # noqa: E402
+from soul_ao.nodes.ros_env import ros_environment  # noqa: E402
 from soul_ao.system import SoulSystem  # noqa: E402
-from graph_support import NAMESPACE  # noqa: E402
+from graph_support import NAMESPACE, domain  # noqa: E402
 from test_nodes_graph import SMALL  # noqa: E402  (the small system of the graph tests)
 
 
@@ -35,7 +35,7 @@ def env(tmp_path_factory):
             os.environ.pop("SOUL_AO_CACHE")
         else:
             os.environ["SOUL_AO_CACHE"] = old
-    return {**ros_environment(unique_domain_id(500)), "SOUL_AO_CACHE": str(cache)}
+    return {**ros_environment(domain()), "SOUL_AO_CACHE": str(cache)}
 
 
 def soul_ao(*args: str) -> list[str]:
@@ -273,7 +273,7 @@ def test_gateway_answers_and_a_second_one_in_the_same_domain_keeps_its_socket(tm
     from soul_ao.commands.param import run_request
     from soul_ao.nodes.param_gateway import ParamGateway, ask_gateway, gateway_path
 
-    d = unique_domain_id(700)
+    d = domain()
     assert ask_gateway({"action": "list", "node": "controller"}, domain_id=d) is None      # none yet: go direct
     first = ParamGateway(run_request, domain_id=d)
     second = ParamGateway(run_request, domain_id=d)          # replaces the socket of the first
@@ -297,7 +297,7 @@ def test_direct_call_to_a_missing_node_names_its_service_in_time_and_leaves_no_p
     def threads() -> int:
         return len(os.listdir("/proc/self/task"))
 
-    d = unique_domain_id(710)
+    d = domain()
     Participant("warm_up", d).close()            # the middleware's per-process threads start with the first
     before = threads()
     client = ParamClient("nosuch", domain_id=d, timeout_s=1.0)

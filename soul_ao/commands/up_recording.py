@@ -54,9 +54,10 @@ def recording_plan(args: argparse.Namespace) -> dict[str, str] | None:
 
 def recording_parameters(recording: dict[str, str], namespace: str) -> dict[str, dict[str, Any]]:
     """Node parameters of a recording: the recorder's settings, and the loop topics it records, which
-    the turbulence source waits for before frame 0 (all by default; none: it waits for nothing)."""
+    the loop nodes wait for the recorder to read before their first frame (``wait_for_recorder``:
+    all by default; none: they wait for nothing)."""
     from soul_ao.bag.budget import selected
-    from soul_ao.nodes.turbulence_source import IMAGE_TOPICS, RECORDED_TOPICS
+    from soul_ao.nodes.base import IMAGE_TOPICS, LOOP_NODE_NAMES, RECORDED_TOPICS
 
     recorder = {"output": str(Path(recording["output"]).resolve())}
     recorder.update({k: recording[k] for k in ("include", "exclude") if recording[k]})
@@ -66,7 +67,8 @@ def recording_parameters(recording: dict[str, str], namespace: str) -> dict[str,
     if recording["include"] or recording["exclude"]:
         topics = list(selected(dict.fromkeys((*RECORDED_TOPICS, *IMAGE_TOPICS), 0.0), namespace,
                                recording["include"], recording["exclude"]))
-        parameters["turbulence_source"] = {"recorded_topics": topics} if topics else {"wait_for_recorder": False}
+        for node in LOOP_NODE_NAMES:
+            parameters[node] = {"recorded_topics": topics} if topics else {"wait_for_recorder": False}
     return parameters
 
 

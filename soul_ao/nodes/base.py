@@ -80,6 +80,14 @@ DIAGNOSTICS_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliabil
                              durability=DurabilityPolicy.TRANSIENT_LOCAL)
 EVENTS_TOPIC = "loop_events"
 DIAGNOSTICS_TOPIC = "loop_diagnostics"
+#: The loop's array topics (images apart), each of which a recorder must read from frame 0.
+RECORDED_TOPICS = ("turbulence_opd", "turbulence_modes", "turbulence_variance", "slopes", "actuator_commands",
+                   "actuator_positions", "asm_limits", "residual_modes", "strehl", "modal_measurement", "modal_command",
+                   "actuator_forces")
+#: The loop's images (recorded too, when published).
+IMAGE_TOPICS = ("mirror_opd", "wfs_frame")
+#: Names of the loop's own nodes (their readers are not an audience).
+LOOP_NODE_NAMES = ("turbulence_source", "wfs_camera", "controller", "asm")
 #: Namespace of a loop node started without ``-r __ns:=`` (a remap still wins).
 DEFAULT_NAMESPACE = "/soul"
 DIAGNOSTICS_PERIOD_S = 1.0
@@ -125,6 +133,9 @@ class LoopNode(Node):
 
     NODE_NAME = "soul_node"
     LIVE_PARAMETERS: tuple[str, ...] = ()
+    #: The node holds its first frame for the recorder itself, while it spins (the turbulence source
+    #: holds frame 0); the others are held before they spin (:func:`~soul_ao.nodes.node_process.hold_for_recorder`).
+    HOLDS_FRAME_ZERO = False
 
     def __init__(self, *, system: Any | None = None, node_name: str | None = None,
                  bus: IntraProcessBus | None = None) -> None:
@@ -138,6 +149,11 @@ class LoopNode(Node):
         self.declare_parameter("max_frames", 0, ro)
         self.declare_parameter("rt_priority", scheduling.NORMAL, ro)
         self.declare_parameter("cpus", "", ro)
+        #: hold the first frame for the recorder (see :meth:`unrecorded_writers`)
+        self.wait_for_recorder = bool(self.declare_parameter("wait_for_recorder", False, ro).value)
+        #: the topics the recorder records (``soul-ao up --include/--exclude``): what wait_for_recorder waits for
+        self.recorded_topics = [str(t) for t in self.declare_parameter(
+            "recorded_topics", [*RECORDED_TOPICS, *IMAGE_TOPICS], ro).value]
         config_file = str(self.get_parameter("config_file").value or "")
         # declared by type only (an empty list has no type for rcl): unset when no overrides are given
         overrides_parameter = self.get_parameter_or("overrides", None)
@@ -275,6 +291,36 @@ class LoopNode(Node):
         """Readers of this node's ``topic``: through DDS and, composed, in this process."""
         count = self._publishers_by_topic[topic].get_subscription_count()
         return count + (self.bus.local_readers(self._resolved[topic]) if self.bus is not None else 0)
+
+    def recorder_reader(self, resolved: str) -> bool:
+        """Whether ``resolved`` has a reliable DDS reader of a node other than the loop's own (the
+        recorder's; a best-effort observer, the live view, records nothing)."""
+        from rclpy.qos import ReliabilityPolicy
+
+        return any(info.node_name not in LOOP_NODE_NAMES and info.qos_profile.reliability == ReliabilityPolicy.RELIABLE
+                   for info in self.get_subscriptions_info_by_topic(resolved))
+
+    def unrecorded_writers(self) -> list[str]:
+        """This node's recorded topics (resolved) of which the recorder would miss the next message:
+        no recorder reader in the ROS graph yet, or this node's writer has not matched every reader
+        the graph lists. (DDS matches each writer with each reader on its own schedule, and what a
+        writer published before it matched a reader reaches that reader only as its last 100
+        frames: a node that starts into a running loop, respawned, would lose the frames it runs
+        through meanwhile.) A topic that a recorder composed into this process records needs no
+        DDS reader."""
+        unread = []
+        for topic, pub in self._publishers_by_topic.items():
+            resolved = self._resolved[topic]
+            if topic not in self.recorded_topics:
+                continue
+            if self.bus is not None and self.bus.recorder is not None and resolved in self.bus.published:
+                if not self.bus.recorded(resolved):
+                    unread.append(resolved)
+                continue
+            readers = len(self.get_subscriptions_info_by_topic(resolved))
+            if not self.recorder_reader(resolved) or pub.get_subscription_count() < readers:
+                unread.append(resolved)
+        return unread
 
     def telemetry_publisher(self, topic: str, shape: tuple[int, ...], labels: Sequence[str]) -> "TelemetryBatch":
         """A telemetry topic: frames of ``shape`` published in batches of ``telemetry.batch_frames``.

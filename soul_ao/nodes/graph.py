@@ -44,6 +44,10 @@ from soul_ao.nodes.ros_env import ros_environment
 
 #: Reader queue of :class:`LoopMonitor` (frames it can fall behind without losing any).
 MONITOR_QUEUE_DEPTH = 10000
+#: The topics on which the turbulence source counts its audience (``wait_for_subscribers``).
+AUDIENCE_TOPICS = ("turbulence_opd", "turbulence_modes")
+#: Seconds :class:`LoopMonitor` holds its audience subscriptions for its other readers to match.
+MONITOR_MATCH_HOLD_S = 30.0
 #: The loop's nodes in the order the light travels; the recorder is added by name.
 LOOP_NODES = ("turbulence_source", "wfs_camera", "controller", "asm")
 #: node name -> module run with ``python -m``.
@@ -158,8 +162,9 @@ class LoopGraph:
         source = self.parameters.setdefault("turbulence_source", {})
         if audience > 1:
             source.setdefault("wait_for_subscribers", audience)
-        if with_recorder:                         # and the recorder has a reader on every topic
-            source.setdefault("wait_for_recorder", True)
+        if with_recorder:                         # and the recorder reads every topic, each node's own too
+            for name in LOOP_NODES:               # (a respawned node then loses none of its first frames)
+                self.parameters.setdefault(name, {}).setdefault("wait_for_recorder", True)
         self._schedule(int(rt_priority), affinity)
         self._params_file: Path | None = None
         self.launch_prefix = {name: list(prefix) for name, prefix in (launch_prefix or {}).items()}
@@ -402,6 +407,13 @@ class LoopMonitor:
     timestamps). A telemetry batch is split into its frames, each with the batch's timestamps. Used by ``soul-ao up`` (loop state), the tests (recorded topics) and the benchmark
     (per-hop latency from the publish timestamps of one frame on successive topics).
 
+    A monitor that is one of the loop's observers (``LoopGraph(observers=...)``) must see every
+    topic from frame 0, but the source counts its audience on the turbulence topics only
+    (:data:`AUDIENCE_TOPICS`), and DDS matches each reader with each writer on its own schedule: a
+    reader of ``actuator_positions`` matched after 100 frames (a busy machine, a fast loop) would
+    miss the first ones. So the monitor subscribes to an audience topic only once each of its
+    other readers has matched a writer (or after :data:`MONITOR_MATCH_HOLD_S`).
+
     Args:
         topics: array topics to subscribe to (relative to ``namespace``).
         namespace: the graph's namespace.
@@ -455,9 +467,27 @@ class LoopMonitor:
         # A deep reader queue: an observer that falls behind (a busy machine) must not lose frames.
         monitor_qos = copy.copy(LOOP_QOS)
         monitor_qos.depth = MONITOR_QUEUE_DEPTH
-        for topic in topics:
-            self.node.create_subscription(Float32MultiArray, f"{self.namespace}/{topic}", array_callback(topic),
-                                          monitor_qos)
+
+        def subscribe(topic: str) -> Any:
+            return self.node.create_subscription(Float32MultiArray, f"{self.namespace}/{topic}",
+                                                 array_callback(topic), monitor_qos)
+
+        held = [t for t in topics if t in AUDIENCE_TOPICS]
+        others = [subscribe(t) for t in topics if t not in AUDIENCE_TOPICS]
+        if held and others:                     # the loop starts once we read an audience topic
+            hold_until = time.monotonic() + MONITOR_MATCH_HOLD_S
+
+            def release_audience() -> None:
+                if hold_timer.is_canceled():
+                    return
+                if all(s.get_publisher_count() > 0 for s in others) or time.monotonic() > hold_until:
+                    hold_timer.cancel()
+                    for topic in held:
+                        subscribe(topic)
+            hold_timer = self.node.create_timer(0.02, release_audience)
+        else:
+            for topic in held:
+                subscribe(topic)
 
         def on_event(msg: Any) -> None:
             with self._lock:

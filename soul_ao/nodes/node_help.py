@@ -21,6 +21,10 @@ COMMON_PARAMETERS: tuple[tuple[str, str, str, str], ...] = (
     ("max_frames", "int", "0", "stop after this many frames (0 = run forever)"),
     ("rt_priority", "int", "0", "SCHED_FIFO priority 1-99 of every thread of the process (0 = normal scheduling)"),
     ("cpus", "string", "''", "CPUs to pin the process to, e.g. '1' or '0-1' ('' = any)"),
+    ("wait_for_recorder", "bool", "false", "hold the first frame until the recorder reads every recorded topic "
+     "this node publishes (at most 20 s); the source holds frame 0 until it reads every topic of the loop, "
+     "saying what it waits for every 5 s"),
+    ("recorded_topics", "string[]", "every array topic", "the topics wait_for_recorder waits for"),
 )
 
 
@@ -50,10 +54,6 @@ def _turbulence_source(c: SoulConfig) -> dict[str, Any]:
              "wind direction per layer [deg] (live)"),
             ("wait_for_subscribers", "int", "1", "hold frame 0 until turbulence_opd or turbulence_modes has this "
              "many subscribers (the WFS + observers; read at start)"),
-            ("wait_for_recorder", "bool", "false", "also hold frame 0 until every recorded topic has a reliable "
-             "reader besides the loop's (the recorder); what it waits for is logged after 5 s (read at start)"),
-            ("recorded_topics", "string[]", "every array topic", "the topics wait_for_recorder waits for "
-             "(read at start)"),
         ],
         "inputs": [("actuator_positions", f"({a},) actuators", "lockstep: frame k is published once positions of "
                     "frame k were seen")],

@@ -31,6 +31,9 @@ from soul_ao.nodes.parent_watch import PARENT_DEATH_SIGNAL, end_with_parent
 FINISH_LINGER_S = 3.0
 #: Seconds a node may take to leave once it stops spinning (linger, acknowledgements, teardown).
 EXIT_WATCHDOG_S = 30.0
+#: Seconds a node with ``wait_for_recorder`` holds its first frame for the recorder to read its
+#: topics; then it goes on, and says which topics the bag may lack the first frames of.
+RECORDER_HOLD_S = 20.0
 
 
 def run_node(node_class: type[LoopNode], args: Sequence[str] | None = None) -> int:
@@ -111,6 +114,7 @@ def run_nodes(node_classes: Sequence[type[LoopNode]], args: Sequence[str] | None
             recorder.start(nodes[0])
         if bus is not None:
             bus.start(executor)
+        hold_for_recorder(nodes, stop_signal)
         while not stop_signal and (waiting := [n for n in nodes if not n.finished.done()]):
             # (with a timeout: without one, Kilted's EventsExecutor busy-waits)
             executor.spin_until_future_complete(waiting[0].finished, timeout_sec=0.2)
@@ -164,6 +168,28 @@ def apply_process_scheduling(nodes: Sequence[LoopNode]) -> str:
     priority = max(n.rt_priority for n in nodes)
     cpus = sorted({c for n in nodes for c in n.cpus})
     return f"scheduling: {scheduling.apply_scheduling(priority, cpus)}"
+
+
+def hold_for_recorder(nodes: Sequence[LoopNode], stop_signal: Sequence[int], timeout_s: float = RECORDER_HOLD_S) -> None:
+    """Before the first frame, while the executor does not spin yet: wait until the recorder reads
+    every recorded topic that the nodes with ``wait_for_recorder`` publish, from their writers'
+    side (:meth:`LoopNode.unrecorded_writers`). Messages that come in meanwhile wait in the
+    readers' queues. A fresh loop is held at frame 0 by the turbulence source anyway; a node
+    respawned into a running loop is not, and would otherwise run through the frames the loop
+    missed before the recorder has matched its writers: they would be lost to the bag. (The source
+    holds frame 0 itself, spinning, and says what it waits for: ``HOLDS_FRAME_ZERO``.)"""
+    holding = [n for n in nodes if n.wait_for_recorder and not n.HOLDS_FRAME_ZERO]
+    deadline = time.monotonic() + timeout_s
+    while holding and not stop_signal:
+        unread = [t for n in holding for t in n.unrecorded_writers()]
+        if not unread:
+            return
+        if time.monotonic() >= deadline:
+            holding[0].get_logger().warning(
+                f"wait_for_recorder: after {timeout_s:g} s the recorder does not read {', '.join(unread)}: "
+                "going on (the bag may lack their first frames)")
+            return
+        time.sleep(0.02)
 
 
 def _arm_exit_watchdog() -> bool:

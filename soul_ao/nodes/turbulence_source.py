@@ -48,22 +48,13 @@ import time
 from typing import Any
 
 import numpy as np
-from rcl_interfaces.msg import ParameterDescriptor
 
 from soul_ao.errors import ParameterError
 from soul_ao.frame_messages import history_depth
-from soul_ao.nodes.base import LoopNode
+from soul_ao.nodes.base import RECORDED_TOPICS, LoopNode
 from soul_ao.nodes.node_process import run_node
 from soul_ao.stages import TurbulenceFrame, TurbulenceStage, needs_opd_map
 
-#: The loop's array topics (images apart), each of which a recorder must read before frame 0.
-RECORDED_TOPICS = ("turbulence_opd", "turbulence_modes", "turbulence_variance", "slopes", "actuator_commands",
-                   "actuator_positions", "asm_limits", "residual_modes", "strehl", "modal_measurement", "modal_command",
-                   "actuator_forces")
-#: The loop's images (recorded too, when published).
-IMAGE_TOPICS = ("mirror_opd", "wfs_frame")
-#: Names of the loop's own nodes (their readers are not an audience).
-LOOP_NODE_NAMES = ("turbulence_source", "wfs_camera", "controller", "asm")
 #: Seconds frame 0 may be held before the node says what it waits for (then again every as many).
 AUDIENCE_REPORT_S = 5.0
 
@@ -71,6 +62,7 @@ AUDIENCE_REPORT_S = 5.0
 class TurbulenceSourceNode(LoopNode):
     NODE_NAME = "turbulence_source"
     LIVE_PARAMETERS = ("seeing_arcsec", "wind_speed_m_s", "wind_direction_deg")
+    HOLDS_FRAME_ZERO = True
 
     def __init__(self, **kw: Any) -> None:
         super().__init__(**kw)
@@ -98,10 +90,6 @@ class TurbulenceSourceNode(LoopNode):
         #: paced: frames released more than one period after their wall-clock time
         self.behind = 0
         self.wait_for_subscribers = int(self.declare_parameter("wait_for_subscribers", 1).value)
-        self.wait_for_recorder = bool(self.declare_parameter("wait_for_recorder", False).value)
-        #: the topics the recorder records (``soul-ao up --include/--exclude``): what wait_for_recorder waits for
-        self.recorded_topics = [str(t) for t in self.declare_parameter(
-            "recorded_topics", [*RECORDED_TOPICS, *IMAGE_TOPICS], ParameterDescriptor(read_only=True)).value]
         self.audience_ready = self.wait_for_subscribers <= 0 and not self.wait_for_recorder
         self._audience_said = time.monotonic()
         self.get_logger().info(f"turbulence source ready ({self.pacing}, {self.config.loop.frame_rate_hz:g} Hz, "
@@ -142,22 +130,17 @@ class TurbulenceSourceNode(LoopNode):
         Reliable readers only: a
         best-effort observer, the live view, may match before the recorder and records nothing.)
         """
-        from rclpy.qos import ReliabilityPolicy
-
         images = ("mirror_opd", "wfs_frame") if self.config.wfs.model == "pyramid" else ("mirror_opd",)
         published = (*RECORDED_TOPICS, *(t for t in images if self.image_every))
         topics = [self.resolve_topic_name(t) for t in published if t in self.recorded_topics]
 
-        def dds_reader(resolved: str) -> bool:
-            return any(info.node_name not in LOOP_NODE_NAMES and info.qos_profile.reliability == ReliabilityPolicy.RELIABLE
-                       for info in self.get_subscriptions_info_by_topic(resolved))
-
         def recorded(resolved: str) -> bool:
             if self.bus is not None and resolved in self.bus.published:   # published in this process
-                return self.bus.recorded(resolved) or self.bus.recorder is None and dds_reader(resolved)
-            return dds_reader(resolved)
+                return self.bus.recorded(resolved) or self.bus.recorder is None and self.recorder_reader(resolved)
+            return self.recorder_reader(resolved)
 
-        return [t for t in topics if not recorded(t)]
+        unread = [t for t in topics if not recorded(t)]
+        return unread + [t for t in self.unrecorded_writers() if t not in unread]   # (and its own writers matched)
 
     def audience_awaited(self, subscribers: int, unread: list[str]) -> str:
         """What frame 0 is held for, in words: the subscribers missing, and for each topic the recorder
