@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import importlib.metadata
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -86,6 +87,22 @@ def test_the_launch_file_starts_the_nodes_of_up_with_its_parameters(case, tmp_pa
         assert expected["recorder"]["output"] == bag and expected["live_view"]["port"] == 0
     if case == "realtime":                              # up's default priority for real-time pacing
         assert expected["controller"]["rt_priority"] == 20
+
+
+def test_a_recording_with_excluded_topics_gives_each_loop_node_the_recorded_topics_without_yaml_aliases(
+        tmp_path, monkeypatch):
+    """Each loop node waits for the recorder on the topics it records (wait_for_recorder): the same
+    list for the four, written out in full for each (rcl's parser refuses a YAML alias: "Will not
+    support aliasing", and the node does not start)."""
+    monkeypatch.chdir(REPO)
+    graph = up_graph(["-o", str(tmp_path / "bag"), "--exclude", "turbulence_opd|_forces$"])
+    parameters = parameters_as_rcl_reads_them(graph, tmp_path)
+    text = graph.parameters_file.read_text()
+    assert not re.search(r"[&*]id\d+", text), text
+    recorded = [parameters[n]["recorded_topics"] for n in ("turbulence_source", "wfs_camera", "controller", "asm")]
+    assert all(r == recorded[0] for r in recorded), recorded
+    assert "slopes" in recorded[0] and "turbulence_opd" not in recorded[0] and "actuator_forces" not in recorded[0]
+    assert all(parameters[n]["wait_for_recorder"] for n in ("turbulence_source", "wfs_camera", "controller", "asm"))
 
 
 def test_ros2_run_starts_the_module_up_runs_for_each_launched_node():

@@ -121,11 +121,12 @@ def build_run_record(*, config_file: str, overrides: Sequence[str], pacing: str,
 
 def dump_run(record: Mapping[str, Any]) -> str:
     """The run record as the YAML string stored in the bag (no anchors: each value written out)."""
-    return yaml.dump(dict(record), Dumper=_PlainDumper, sort_keys=False, default_flow_style=None, width=1 << 16)
+    return yaml.dump(dict(record), Dumper=PlainDumper, sort_keys=False, default_flow_style=None, width=1 << 16)
 
 
-class _PlainDumper(getattr(yaml, "CSafeDumper", yaml.SafeDumper)):  # type: ignore[misc]  # libyaml: ~3x faster
-    """A safe dumper that writes a value shared by several keys in full each time (no ``&id001``)."""
+class PlainDumper(getattr(yaml, "CSafeDumper", yaml.SafeDumper)):  # type: ignore[misc]  # libyaml: ~3x faster
+    """A safe dumper that writes a value shared by several keys in full each time (no ``&id001``:
+    rcl's parameter-file parser refuses aliases, "Will not support aliasing")."""
 
     def ignore_aliases(self, data: Any) -> bool:
         return True

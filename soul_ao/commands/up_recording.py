@@ -68,7 +68,7 @@ def recording_parameters(recording: dict[str, str], namespace: str) -> dict[str,
         topics = list(selected(dict.fromkeys((*RECORDED_TOPICS, *IMAGE_TOPICS), 0.0), namespace,
                                recording["include"], recording["exclude"]))
         for node in LOOP_NODE_NAMES:
-            parameters[node] = {"recorded_topics": topics} if topics else {"wait_for_recorder": False}
+            parameters[node] = {"recorded_topics": list(topics)} if topics else {"wait_for_recorder": False}
     return parameters
 
 

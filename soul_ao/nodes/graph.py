@@ -252,7 +252,9 @@ class LoopGraph:
     def _write_parameters(self) -> None:
         assert self.log_dir is not None
         self._params_file = self.log_dir / "graph_parameters.yaml"
-        self._params_file.write_text(yaml.safe_dump(self.parameters_document(), sort_keys=False))
+        from soul_ao.bag.run_info import PlainDumper     # (a list shared by two nodes: no YAML alias)
+
+        self._params_file.write_text(yaml.dump(self.parameters_document(), Dumper=PlainDumper, sort_keys=False))
 
     def _spawn(self, node: NodeProcess) -> None:
         assert self.log_dir is not None
