@@ -78,6 +78,25 @@ def test_a_teardown_blocked_on_a_lock_leaves_both_stacks_naming_the_blocking_fra
         assert re.search(r"in PyThread_acquire_lock_timed", native_part), log
 
 
+A_WATCH_STOOD_DOWN = """
+import sys, time
+from soul_ao.nodes import native_stacks
+native_stacks.watch_native_stacks(1.0, "short of its first turn")
+if sys.argv[1] == "stand-down":
+    native_stacks.stop_watchers()
+time.sleep(4.0)
+"""
+
+
+def test_a_watch_stood_down_writes_nothing_one_left_armed_writes_the_stacks():
+    """The start watch of a node process (node_process.START_WATCH_S): once the executor turns it
+    stands down and the log stays clean; a process still short of it past the time gets its stacks."""
+    logs = {how: subprocess.run([sys.executable, "-c", A_WATCH_STOOD_DOWN, how], capture_output=True, text=True,
+                                timeout=60).stderr for how in ("stand-down", "armed")}
+    assert native_stacks.HEADER not in logs["stand-down"], logs["stand-down"]
+    assert "still short of its first turn after 1 s" in logs["armed"] and native_stacks.HEADER in logs["armed"], logs
+
+
 def line_of(source: str, text: str) -> int:
     """Line number (1-based, as tracebacks count in ``python -c``) where ``text`` starts in ``source``."""
     return source[: source.index(text)].count("\n") + 1

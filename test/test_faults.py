@@ -61,7 +61,12 @@ class Up:
         self.cwd = cwd
 
     def text(self) -> str:
-        return self.out.read_text() + "\n--- stderr:\n" + self.err.read_text()
+        """up's stdout and stderr, and the last lines of each node's log while up keeps them."""
+        err = self.err.read_text()
+        logs = re.search(r"^started .*; node logs \(until up ends\) in (\S+)$", err, re.M)
+        tails = [f"\n--- {log.name} (last lines):\n" + "\n".join(log.read_text(errors="replace").splitlines()[-80:])
+                 for log in sorted(Path(logs.group(1)).glob("*.log"))] if logs else []
+        return self.out.read_text() + "\n--- stderr:\n" + err + "".join(tails)
 
     def wait_for(self, pattern: str, timeout_s: float, stream: str = "out", after: int = 0) -> re.Match:
         """The first match of ``pattern`` (multiline) in ``stream`` past offset ``after``, waiting for it."""

@@ -172,7 +172,7 @@ def main(args: argparse.Namespace) -> int:
     try:
         graph.start()
         print(f"started {', '.join(f'{n.name} (pid {n.pid})' for n in graph.nodes)}; "
-              f"{args.pacing}, namespace {args.namespace}", file=sys.stderr)
+              f"{args.pacing}, namespace {args.namespace}; node logs (until up ends) in {graph.log_dir}", file=sys.stderr)
         if args.without:
             print(f"left out: {args.without}; the loop waits for your node in its place (docs/interface.md), "
                   f"started e.g. as: python -m YOUR_MODULE --ros-args -r __ns:={graph.namespace} "

@@ -75,3 +75,11 @@ def watch_native_stacks(after_s: float, what: str) -> bool:
     ctypes.CDLL(None).prctl(_PR_SET_PTRACER, watcher.pid, 0, 0, 0)   # (EINVAL without Yama: nothing to do)
     _watchers.append((watcher, write_end))
     return True
+
+
+def stop_watchers() -> None:
+    """Stand down every watcher this process started (what it watched for is over): each sees its
+    pipe close and leaves without writing."""
+    while _watchers:
+        _, write_end = _watchers.pop()
+        os.close(write_end)
