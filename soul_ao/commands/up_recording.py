@@ -57,7 +57,8 @@ def recording_parameters(recording: dict[str, str], namespace: str) -> dict[str,
     the loop nodes wait for the recorder to read before their first frame (``wait_for_recorder``:
     all by default; none: they wait for nothing)."""
     from soul_ao.bag.budget import selected
-    from soul_ao.nodes.base import IMAGE_TOPICS, LOOP_NODE_NAMES, RECORDED_TOPICS
+    from soul_ao.nodes.base import IMAGE_TOPICS, RECORDED_TOPICS
+    from soul_ao.nodes.graph import LOOP_NODES
 
     recorder = {"output": str(Path(recording["output"]).resolve())}
     recorder.update({k: recording[k] for k in ("include", "exclude") if recording[k]})
@@ -67,7 +68,7 @@ def recording_parameters(recording: dict[str, str], namespace: str) -> dict[str,
     if recording["include"] or recording["exclude"]:
         topics = list(selected(dict.fromkeys((*RECORDED_TOPICS, *IMAGE_TOPICS), 0.0), namespace,
                                recording["include"], recording["exclude"]))
-        for node in LOOP_NODE_NAMES:
+        for node in LOOP_NODES:
             parameters[node] = {"recorded_topics": list(topics)} if topics else {"wait_for_recorder": False}
     return parameters
 

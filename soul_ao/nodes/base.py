@@ -50,6 +50,7 @@ from soul_ao.config import SoulConfig, load_config
 from soul_ao.errors import NonFiniteError, ShapeError, SoulAOError
 from soul_ao.frame_messages import HISTORY_FRAMES, decode_frames, encode_cdr, history_depth
 from soul_ao.nodes import scheduling
+from soul_ao.nodes.graph import LOOP_NODES
 from soul_ao.nodes.pacing import PACING_MODES
 from soul_ao.nodes.intra_process import IntraProcessBus, LocalSubscription
 
@@ -86,8 +87,6 @@ RECORDED_TOPICS = ("turbulence_opd", "turbulence_modes", "turbulence_variance", 
                    "actuator_forces")
 #: The loop's images (recorded too, when published).
 IMAGE_TOPICS = ("mirror_opd", "wfs_frame")
-#: Names of the loop's own nodes (their readers are not an audience).
-LOOP_NODE_NAMES = ("turbulence_source", "wfs_camera", "controller", "asm")
 #: Namespace of a loop node started without ``-r __ns:=`` (a remap still wins).
 DEFAULT_NAMESPACE = "/soul"
 DIAGNOSTICS_PERIOD_S = 1.0
@@ -293,11 +292,12 @@ class LoopNode(Node):
         return count + (self.bus.local_readers(self._resolved[topic]) if self.bus is not None else 0)
 
     def recorder_reader(self, resolved: str) -> bool:
-        """Whether ``resolved`` has a reliable DDS reader of a node other than the loop's own (the
-        recorder's; a best-effort observer, the live view, records nothing)."""
+        """Whether ``resolved`` has a reliable DDS reader of a node other than the loop's own
+        (:data:`~soul_ao.nodes.graph.LOOP_NODES`): the recorder's; a best-effort observer, the
+        live view, records nothing."""
         from rclpy.qos import ReliabilityPolicy
 
-        return any(info.node_name not in LOOP_NODE_NAMES and info.qos_profile.reliability == ReliabilityPolicy.RELIABLE
+        return any(info.node_name not in LOOP_NODES and info.qos_profile.reliability == ReliabilityPolicy.RELIABLE
                    for info in self.get_subscriptions_info_by_topic(resolved))
 
     def unrecorded_writers(self) -> list[str]:
