@@ -295,10 +295,7 @@ class LoopNode(Node):
         """Whether ``resolved`` has a reliable DDS reader of a node other than the loop's own
         (:data:`~soul_ao.nodes.graph.LOOP_NODES`): the recorder's; a best-effort observer, the
         live view, records nothing."""
-        from rclpy.qos import ReliabilityPolicy
-
-        return any(info.node_name not in LOOP_NODES and info.qos_profile.reliability == ReliabilityPolicy.RELIABLE
-                   for info in self.get_subscriptions_info_by_topic(resolved))
+        return any(map(_records, self.get_subscriptions_info_by_topic(resolved)))
 
     def unrecorded_writers(self) -> list[str]:
         """This node's recorded topics (resolved) of which the recorder would miss the next message:
@@ -317,8 +314,8 @@ class LoopNode(Node):
                 if not self.bus.recorded(resolved):
                     unread.append(resolved)
                 continue
-            readers = len(self.get_subscriptions_info_by_topic(resolved))
-            if not self.recorder_reader(resolved) or pub.get_subscription_count() < readers:
+            readers = self.get_subscriptions_info_by_topic(resolved)
+            if not any(map(_records, readers)) or pub.get_subscription_count() < len(readers):
                 unread.append(resolved)
         return unread
 
@@ -459,6 +456,13 @@ class LoopNode(Node):
             if remaining <= 0 or pub.get_subscription_count() == 0:
                 continue
             pub.wait_for_all_acked(Duration(seconds=remaining))
+
+
+def _records(reader: Any) -> bool:
+    """Whether a subscription's info is a recorder's: reliable, of a node other than the loop's own."""
+    from rclpy.qos import ReliabilityPolicy
+
+    return reader.node_name not in LOOP_NODES and reader.qos_profile.reliability == ReliabilityPolicy.RELIABLE
 
 
 class TelemetryBatch:
