@@ -1,5 +1,6 @@
-"""The teardown cut: a node whose run is complete cannot hang in its ROS teardown, even in a C call
-that holds the GIL; it leaves with exit code 14, its Python tracebacks and native stacks in the log."""
+"""The start and teardown cuts: a node cannot hang short of its first executor turn, nor in its ROS
+teardown once its run is complete, even in a C call that holds the GIL; it leaves with exit code 12
+(stuck at start) or 14 (teardown cut), its Python tracebacks and native stacks in the log."""
 
 from __future__ import annotations
 
@@ -78,23 +79,34 @@ def test_a_teardown_blocked_on_a_lock_leaves_both_stacks_naming_the_blocking_fra
         assert re.search(r"in PyThread_acquire_lock_timed", native_part), log
 
 
-A_WATCH_STOOD_DOWN = """
-import sys, time
-from soul_ao.nodes import native_stacks
-native_stacks.watch_native_stacks(1.0, "short of its first turn")
+A_START_CUT = """
+import ctypes, sys
+from soul_ao.nodes import exit_codes
+exit_codes.arm_start_cut(1.0)
 if sys.argv[1] == "stand-down":
-    native_stacks.stop_watchers()
-time.sleep(4.0)
+    exit_codes.disarm_start_cut()
+ctypes.PyDLL(None).sleep(int(sys.argv[2]))     # a C call that keeps the GIL: no Python code runs
 """
 
 
-def test_a_watch_stood_down_writes_nothing_one_left_armed_writes_the_stacks():
-    """The start watch of a node process (node_process.START_WATCH_S): once the executor turns it
-    stands down and the log stays clean; a process still short of it past the time gets its stacks."""
-    logs = {how: subprocess.run([sys.executable, "-c", A_WATCH_STOOD_DOWN, how], capture_output=True, text=True,
-                                timeout=60).stderr for how in ("stand-down", "armed")}
-    assert native_stacks.HEADER not in logs["stand-down"], logs["stand-down"]
-    assert "still short of its first turn after 1 s" in logs["armed"] and native_stacks.HEADER in logs["armed"], logs
+def test_a_start_cut_stood_down_lets_the_node_run_one_left_armed_ends_it_with_its_stacks_and_code_12():
+    """The start cut of a node process (node_process.START_WATCH_S): once the executor turns it
+    stands down, the process runs on and its log stays clean; a process still short of its first
+    turn past the time, stuck in a C call that holds the GIL, gets its Python and native stacks
+    written and ends with exit_codes.STUCK_AT_START, which its launcher starts once more."""
+    runs = {}
+    for how, sleep_s in (("stand-down", 3), ("armed", 60)):
+        start = time.monotonic()
+        done = subprocess.run([sys.executable, "-c", A_START_CUT, how, str(sleep_s)], capture_output=True, text=True,
+                              timeout=90)
+        runs[how] = (done.returncode, done.stderr, time.monotonic() - start)
+    code, log, _ = runs["stand-down"]
+    assert code == 0 and native_stacks.HEADER not in log and "Timeout" not in log, runs["stand-down"]
+    code, log, took = runs["armed"]
+    assert code == exit_codes.STUCK_AT_START == 12, runs["armed"]
+    assert took < 45, took                                 # cut after 1 s and the dump, not the 60 s sleep
+    assert "Timeout (0:00:01)" in log and "still short of its executor's first turn after 1 s" in log, log
+    assert native_stacks.HEADER in log and "stuck at start" in exit_codes.describe(12), log
 
 
 def line_of(source: str, text: str) -> int:

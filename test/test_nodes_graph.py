@@ -13,6 +13,7 @@ import os
 import re
 import signal
 import subprocess
+import sys
 import time
 
 import numpy as np
@@ -20,6 +21,7 @@ import pytest
 
 pytest.importorskip("rclpy")
 
+from soul_ao.nodes import native_stacks  # noqa: E402
 from soul_ao.nodes.graph import LoopGraph, LoopMonitor  # noqa: E402
 from soul_ao.nodes.param_client import ParamClient  # noqa: E402
 from soul_ao.nodes.ros_env import find_executable, ros_environment  # noqa: E402
@@ -88,6 +90,37 @@ def test_lockstep_graph_is_bit_identical_to_the_in_process_loop(graph_run, refer
 def test_composed_loop_nodes_are_bit_identical_to_the_in_process_loop(cache_env, reference, composed):
     """ROS 2 composition (loop nodes sharing a process and an executor) changes nothing in the numbers."""
     run = run_graph(cache_env, composed=composed)
+    for topic in TOPICS:
+        np.testing.assert_array_equal(run[topic], reference[topic], err_msg=topic)
+
+
+#: A launch prefix that makes the node's first start stick, as seen on a loaded machine (a C call
+#: that keeps the GIL and never returns), under the node's own start cut; its second start is the node.
+STUCK_ONCE = """
+import ctypes, os, sys
+marker = sys.argv[1]
+if not os.path.exists(marker):
+    open(marker, "w").close()
+    from soul_ao.nodes import exit_codes
+    exit_codes.arm_start_cut(1.0)
+    ctypes.PyDLL(None).sleep(120)
+os.execv(sys.argv[2], sys.argv[2:])
+"""
+
+
+def test_a_node_stuck_at_start_is_started_once_more_and_the_loop_is_bit_identical(cache_env, reference, tmp_path,
+                                                                                   capfd):
+    """A node that ends stuck at start (exit 12, its stacks in its log) had done no frame: the graph
+    starts it again, says so, and the lock-step loop gives the same bits as without the fault."""
+    marker, logs = tmp_path / "stuck_once", tmp_path / "logs"
+    run = run_graph(cache_env, log_dir=logs,
+                    launch_prefix={"controller": [sys.executable, "-c", STUCK_ONCE, str(marker)]})
+    assert marker.exists()
+    said = re.search(r"^soul_ao: node controller \(pid \d+\) was stuck at start.*: started again \(pid \d+; ",
+                     capfd.readouterr().err, re.M)
+    assert said, "the graph did not say it started the stuck node again"
+    log = (logs / "controller.log").read_text()
+    assert native_stacks.HEADER in log and "Timeout (0:00:01)" in log, log
     for topic in TOPICS:
         np.testing.assert_array_equal(run[topic], reference[topic], err_msg=topic)
 

@@ -14,7 +14,7 @@ import signal
 import sys
 from typing import NoReturn
 
-from soul_ao.nodes.native_stacks import watch_native_stacks
+from soul_ao.nodes.native_stacks import stop_watchers, watch_native_stacks
 
 #: The run ended as asked (max_frames, or a stop signal): every frame published and acknowledged.
 FINISHED = 0
@@ -38,6 +38,13 @@ EXIT_WATCHDOG = 1
 TEARDOWN_CUT = int(signal.SIGALRM)
 #: Exit codes of a node that finished its run (a launcher reports TEARDOWN_CUT as a warning).
 FINISHED_CODES = (FINISHED, TEARDOWN_CUT)
+#: The node did not reach its executor's first turn within its start watch (:func:`arm_start_cut`;
+#: its log has every thread's traceback and native stack): SIGUSR2, whose handler is libc's
+#: ``_exit(signum)``: 12. Seen on a loaded 2-core machine, about once in 250 node starts: a loop node
+#: logged its scheduling line and then nothing, not even that its launcher had gone (its main
+#: thread never came back from a C call). It had done no frame, so its launcher starts it once more
+#: (:class:`soul_ao.nodes.graph.LoopGraph`): nothing is lost.
+STUCK_AT_START = int(signal.SIGUSR2)
 #: Seconds the ROS teardown of a process whose work is complete may take before every thread's
 #: Python traceback (faulthandler) and native stack (:mod:`soul_ao.nodes.native_stacks`) go to its
 #: log; TEARDOWN_CUT_S later it ends with TEARDOWN_CUT. Normal teardown takes 10-30 ms; a native
@@ -56,6 +63,8 @@ def describe(code: int) -> str:
         return f"did not leave in time or raised (exit code {code}; traceback in its log)"
     if code == ERROR:
         return f"refused its configuration or input (exit code {code})"
+    if code == STUCK_AT_START:
+        return f"stuck at start, short of its first turn (exit code {code}; its stacks in its log)"
     if code < 0:
         return f"killed by signal {-code}"
     return f"exit code {code}"
@@ -72,13 +81,7 @@ def arm_teardown_cut(watchdog_s: float = TEARDOWN_WATCHDOG_S, cut_s: float = TEA
     also bounds the interpreter's own exit, where faulthandler is already off (the native watcher
     still sees it). Any earlier faulthandler watchdog is replaced. Returns True once armed.
     """
-    import ctypes
-
-    libc = ctypes.CDLL(None, use_errno=True)
-    libc.signal.restype = ctypes.c_void_p
-    libc.signal.argtypes = [ctypes.c_int, ctypes.c_void_p]
-    sig_err = ctypes.c_void_p(-1).value
-    if libc.signal(signal.SIGALRM, ctypes.cast(libc._exit, ctypes.c_void_p).value) == sig_err:
+    if not _exit_on(signal.SIGALRM):
         faulthandler.dump_traceback_later(watchdog_s + cut_s, exit=True)     # (not seen on Linux)
         return True
     faulthandler.cancel_dump_traceback_later()
@@ -86,6 +89,44 @@ def arm_teardown_cut(watchdog_s: float = TEARDOWN_WATCHDOG_S, cut_s: float = TEA
     watch_native_stacks(watchdog_s, "in its ROS teardown")
     signal.alarm(int(math.ceil(watchdog_s + cut_s)))
     return True
+
+
+def arm_start_cut(after_s: float) -> None:
+    """Bound a node's start, whatever holds the GIL: if :func:`disarm_start_cut` is not called within
+    ``after_s``, faulthandler writes every thread's traceback to stderr, a watcher process writes
+    every native stack there, then sends SIGUSR2, whose handler is libc's ``_exit``: the process
+    ends with :data:`STUCK_AT_START` (no Python code runs, so a C call that never returns cannot
+    stop it)."""
+    global _start_cut_armed
+    faulthandler.dump_traceback_later(after_s, exit=False)
+    then = int(signal.SIGUSR2) if _exit_on(signal.SIGUSR2) else None
+    watch_native_stacks(after_s, "short of its executor's first turn", then_signal=then)
+    _start_cut_armed = True
+
+
+def disarm_start_cut() -> None:
+    """The node has started (or stops before it did): stand the start cut down, SIGUSR2 back to its
+    default action. Once disarmed, a no-op: the exit watchdog and teardown cut armed later stay."""
+    global _start_cut_armed
+    if _start_cut_armed:
+        _start_cut_armed = False
+        faulthandler.cancel_dump_traceback_later()
+        stop_watchers()
+        signal.signal(signal.SIGUSR2, signal.SIG_DFL)
+
+
+_start_cut_armed = False
+
+
+def _exit_on(sig: int) -> bool:
+    """Make libc's ``_exit`` the C handler of ``sig``: the process ends with the signal's number,
+    from whichever thread takes it, without the GIL. False where the handler cannot be set."""
+    import ctypes
+
+    libc = ctypes.CDLL(None, use_errno=True)
+    libc.signal.restype = ctypes.c_void_p
+    libc.signal.argtypes = [ctypes.c_int, ctypes.c_void_p]
+    return libc.signal(int(sig), ctypes.cast(libc._exit, ctypes.c_void_p).value) != ctypes.c_void_p(-1).value
 
 
 def leave(code: int) -> NoReturn:

@@ -19,6 +19,10 @@ have already processed. The restarted node's own state is new (a controller rest
 WFS with a fresh noise sequence, live parameter changes are lost), so the data after a restart
 differs from an uninterrupted run; the turbulence source continues its atmosphere exactly (same seed,
 stepped forward). A node dead for more than 100 frames of another node's output cannot rejoin.
+
+A node that ends stuck at start (:data:`soul_ao.nodes.exit_codes.STUCK_AT_START`: no executor turn
+within its start cut, its stacks in its log) is started once more by the graph itself, saying so
+on stderr: it had done no frame, so nothing is lost.
 """
 
 from __future__ import annotations
@@ -30,7 +34,8 @@ import subprocess
 import sys
 import tempfile
 import time
-from dataclasses import dataclass
+from collections.abc import Callable
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -50,6 +55,8 @@ AUDIENCE_TOPICS = ("turbulence_opd", "turbulence_modes")
 MONITOR_MATCH_HOLD_S = 30.0
 #: The loop's nodes in the order the light travels; the recorder is added by name.
 LOOP_NODES = ("turbulence_source", "wfs_camera", "controller", "asm")
+#: Times a process that ended stuck at start (exit_codes.STUCK_AT_START) is started again.
+START_RETRIES = 1
 #: node name -> module run with ``python -m``.
 NODE_MODULES = {name: f"soul_ao.nodes.{name}" for name in (*LOOP_NODES, "recorder", "player", "live_view")}
 #: Environment every node process gets on top of ros_environment().
@@ -71,13 +78,25 @@ class NodeProcess:
     process: subprocess.Popen | None = None
     log_path: Path | None = None
     restarts: int = 0
+    start_retries: int = 0          #: times it was started again after it ended stuck at start
+    #: starts the process again (its graph's): a process that ended stuck at start is relaunched
+    relaunch: Callable[["NodeProcess"], None] | None = field(default=None, repr=False)
 
     @property
     def pid(self) -> int | None:
         return None if self.process is None else self.process.pid
 
     def returncode(self) -> int | None:
-        return None if self.process is None else self.process.poll()
+        """None while it runs; its exit code once it ended. One that ended stuck at start is
+        relaunched (at most :data:`START_RETRIES` times) and runs again."""
+        if self.process is None:
+            return None
+        code = self.process.poll()
+        if code == exit_codes.STUCK_AT_START and self.relaunch is not None and self.start_retries < START_RETRIES:
+            self.start_retries += 1
+            self.relaunch(self)
+            return self.process.poll()
+        return code
 
 
 class LoopGraph:
@@ -259,6 +278,7 @@ class LoopGraph:
     def _spawn(self, node: NodeProcess) -> None:
         assert self.log_dir is not None
         node.log_path = self.log_dir / f"{node.name}.log"
+        node.relaunch = self._relaunch_stuck
         log = open(node.log_path, "ab")
         try:
             node.process = subprocess.Popen(self.command(node), env={**self.env, **launcher_environment()}, stdout=log,
@@ -284,6 +304,18 @@ class LoopGraph:
             self.stop()
             raise GraphError(f"cannot start node {node.name}: {err}") from err
         return self
+
+    def _relaunch_stuck(self, node: NodeProcess) -> None:
+        """Start ``node`` again after it ended stuck at start, and say so (its log keeps the stacks)."""
+        stuck_pid = node.pid
+        try:
+            self._spawn(node)
+        except OSError as err:
+            print(f"soul_ao: node {node.name} (pid {stuck_pid}) was stuck at start and cannot start again: {err}",
+                  file=sys.stderr, flush=True)
+            return
+        print(f"soul_ao: node {node.name} (pid {stuck_pid}) was {exit_codes.describe(exit_codes.STUCK_AT_START)}: "
+              f"started again (pid {node.pid}; log {node.log_path})", file=sys.stderr, flush=True)
 
     def restart(self, name: str) -> NodeProcess:
         """Start node ``name`` again (after it died or was killed); the others keep running."""

@@ -49,11 +49,12 @@ def dump_command(pid: int) -> list[str] | None:
     return None
 
 
-def watch_native_stacks(after_s: float, what: str) -> bool:
+def watch_native_stacks(after_s: float, what: str, then_signal: int | None = None) -> bool:
     """Have this process's thread states and native stacks written to its stderr if it is still alive
     ``after_s`` from now (the states alone where neither py-spy nor gdb is installed); ``what`` says
-    what it is doing (for the header line). Returns False (and writes why) when the watcher cannot
-    start; the process goes on either way."""
+    what it is doing (for the header line); ``then_signal``: sent to the process once they are
+    written. Returns False (and writes why) when the watcher cannot start; the process goes on
+    either way."""
     pid = os.getpid()
     command = dump_command(pid)
     tool = Path(command[0]).name if command else "no py-spy or gdb installed: thread states only"
@@ -62,7 +63,9 @@ def watch_native_stacks(after_s: float, what: str) -> bool:
               f"echo {shlex.quote(header)} >&2\n"
               f"{THREAD_STATES.format(pid=pid)} >&2\n")
     if command:
-        script += f"exec timeout --foreground {DUMP_TIMEOUT_S} {shlex.join(command)} >&2"
+        script += f"timeout --foreground {DUMP_TIMEOUT_S} {shlex.join(command)} >&2\n"
+    if then_signal is not None:
+        script += f"kill -{int(then_signal)} {pid}\n"
     read_end, write_end = os.pipe()             # (both non-inheritable: no other child keeps it open)
     try:
         watcher = subprocess.Popen(["bash", "-c", script], stdin=read_end, stdout=subprocess.DEVNULL)

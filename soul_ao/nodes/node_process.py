@@ -20,7 +20,7 @@ from typing import Any, NoReturn
 import rclpy
 
 from soul_ao.errors import SoulAOError
-from soul_ao.nodes import exit_codes, native_stacks, scheduling
+from soul_ao.nodes import exit_codes, scheduling
 from soul_ao.nodes.base import LoopNode
 from soul_ao.nodes.intra_process import IntraProcessBus
 from soul_ao.nodes.parent_watch import PARENT_DEATH_SIGNAL, end_with_parent
@@ -34,11 +34,11 @@ EXIT_WATCHDOG_S = 30.0
 #: Seconds a node with ``wait_for_recorder`` holds its first frame for the recorder to read its
 #: topics; then it goes on, and says which topics the bag may lack the first frames of.
 RECORDER_HOLD_S = 20.0
-#: Seconds from the node's scheduling line to the executor's first turn (the recorder's hold
-#: included) after which the node writes every thread's Python traceback and native stack to its
-#: log: seen twice on a loaded machine, a controller that said "scheduling: ..." and then nothing,
-#: not even that its launcher had gone (its main thread never came back from a C call).
-START_WATCH_S = 45.0
+#: Seconds from the node's scheduling line to the executor's first turn (the recorder's hold, at
+#: most RECORDER_HOLD_S, included) after which the node writes every thread's Python traceback and
+#: native stack to its log and ends with :data:`soul_ao.nodes.exit_codes.STUCK_AT_START`; its
+#: launcher starts it once more. (Normal: under 2 s beside two CPU-bound processes.)
+START_WATCH_S = 30.0
 
 
 def run_node(node_class: type[LoopNode], args: Sequence[str] | None = None) -> int:
@@ -111,8 +111,7 @@ def run_nodes(node_classes: Sequence[type[LoopNode]], args: Sequence[str] | None
             from soul_ao.nodes.composed_recorder import ComposedRecorder
             recorder = ComposedRecorder(bus)
         nodes[0].get_logger().info(apply_process_scheduling(nodes))
-        faulthandler.dump_traceback_later(START_WATCH_S, exit=False)
-        native_stacks.watch_native_stacks(START_WATCH_S, "short of its executor's first turn")
+        exit_codes.arm_start_cut(START_WATCH_S)
         executor = EventsExecutor()
         for node in nodes:
             executor.add_node(node)
@@ -126,10 +125,10 @@ def run_nodes(node_classes: Sequence[type[LoopNode]], args: Sequence[str] | None
         while not stop_signal and (waiting := [n for n in nodes if not n.finished.done()]):
             # (with a timeout: without one, Kilted's EventsExecutor busy-waits)
             executor.spin_until_future_complete(waiting[0].finished, timeout_sec=0.2)
-            if not started:                         # the executor turns: the start watch stands down
+            if not started:                         # the executor turns: the start cut stands down
                 started = True
-                faulthandler.cancel_dump_traceback_later()
-                native_stacks.stop_watchers()
+                exit_codes.disarm_start_cut()
+        exit_codes.disarm_start_cut()               # (stopped before its first turn: down too)
         watchdog = _arm_exit_watchdog()
         if not stop_signal:
             # Stay a moment after the last frame: an observer whose reader matched these nodes'
@@ -150,6 +149,7 @@ def run_nodes(node_classes: Sequence[type[LoopNode]], args: Sequence[str] | None
         print(f"{names}: error: {err}", file=sys.stderr)
         code = exit_codes.ERROR
     finally:
+        exit_codes.disarm_start_cut()
         watchdog = watchdog or _arm_exit_watchdog()
         if recorder is not None:
             if not recorder.close():                # (a no-op once closed above)
