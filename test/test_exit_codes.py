@@ -63,20 +63,21 @@ def test_a_teardown_blocked_on_a_lock_leaves_both_stacks_naming_the_blocking_fra
     log = done.stderr
     assert done.returncode == exit_codes.TEARDOWN_CUT, (done.returncode, log)
     assert "not cut" not in done.stdout
-    python_part, _, native_part = log.partition(native_stacks.HEADER)
+    # (faulthandler and the watcher both write at the threshold, in either order: each is found by its format)
     blocked, caller, keeper = (line_of(TEARDOWN_BLOCKED_ON_A_LOCK, text) for text in
                                ("held.acquire()", "destroy_shared_handle()\nprint", "threading.Event().wait()"))
     # faulthandler: the main thread stands in the blocking call, the keeper in its wait
     assert re.search(rf'File "<string>", line {blocked} in destroy_shared_handle\n\s+File "<string>", line {caller} in <module>',
-                     python_part), log
-    assert f'line {keeper} in keep_the_lock' in python_part, log
-    assert native_part, log                                   # the watcher wrote its header, then the stacks
-    if "py-spy" in native_part.splitlines()[0]:
+                     log), log
+    assert f'line {keeper} in keep_the_lock' in log, log
+    header = re.search(rf"^.*{native_stacks.HEADER}.*$", log, re.M)
+    assert header, log                                        # the watcher wrote its header, then the stacks
+    if "py-spy" in header.group(0):
         # the C frames of the lock's wait, directly under the Python frame that asked for it
         assert re.search(r"PyThread_acquire_lock_timed.*\n.*lock_PyThread_acquire_lock.*\n\s+"
-                         rf"destroy_shared_handle \(<string>:{blocked}\)", native_part), log
+                         rf"destroy_shared_handle \(<string>:{blocked}\)", log), log
     else:
-        assert re.search(r"in PyThread_acquire_lock_timed", native_part), log
+        assert re.search(r"in PyThread_acquire_lock_timed", log), log
 
 
 A_START_CUT = """
