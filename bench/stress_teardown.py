@@ -1,4 +1,4 @@
-"""Catch the rare hung ROS teardown of a node process with a native stack (issue 17 item 2).
+"""Catch the rare hung ROS teardown, or stuck start, of a node process with a native stack.
 
 Runs short lock-step graphs (the graph tests' small system) one after another, for ``--minutes``.
 Each node process arms its teardown cut after logging "run complete ... leaving ROS" (the line
@@ -6,8 +6,10 @@ before its ROS teardown): 3 s later it writes its own Python tracebacks (faultha
 states and native stacks (py-spy, :mod:`soul_ao.nodes.native_stacks`) to its log, 9 s after that
 the cut ends it (exit code 14). A node still alive ``--hang-s`` after that line is caught here too:
 its thread states again (do the CPU ticks grow: spinning, or waiting?) and ``gdb``'s ``thread apply
-all bt`` go to ``--out``/stacks-PID.txt, and the graph's logs are kept. Prints one line per graph
-and a summary: graphs run, node exits by code, teardown times (log line to exit), hangs caught.
+all bt`` go to ``--out``/stacks-PID.txt, and the graph's logs are kept. A node stuck short of its
+first executor turn ends itself with its stacks in its log (exit 12, ``exit_codes.STUCK_AT_START``)
+and the graph starts it once more: that graph's logs are kept too. Prints one line per graph and a
+summary: graphs run, node exits by code, teardown times (log line to exit), hangs caught, stuck starts.
 
 Usage: ``python bench/stress_teardown.py --minutes 20 --out /tmp/teardown`` (py-spy: ``pip install
 py-spy``, gdb: ``apt-get install gdb``; ptrace must be allowed: root, or ``kernel.yama.ptrace_scope=0``).
@@ -67,6 +69,7 @@ def main() -> int:
     codes: Counter[int] = Counter()
     teardown_s: list[float] = []
     caught: list[str] = []
+    stuck_starts: list[str] = []
     graphs = 0
     stop: list[int] = []                # Ctrl-C: finish this graph, then the summary
     signal.signal(signal.SIGINT, lambda signum, _frame: stop.append(signum))
@@ -107,13 +110,17 @@ def main() -> int:
                 for name, rc in graph.poll():
                     codes[rc] += 1
             slow = max(took.values(), default=0.0) > TEARDOWN_WATCHDOG_S      # (its log has the node's own dump)
-            if not hung and not slow and all(rc == 0 for _, rc in graph.poll()):
+            stuck = [n.name for n in graph.nodes if n.start_retries]            # (its log has the node's own dump)
+            stuck_starts.extend(f"graph {graphs}: {name}" for name in stuck)
+            if not hung and not slow and not stuck and all(rc == 0 for _, rc in graph.poll()):
                 shutil.rmtree(logs, ignore_errors=True)
             print(f"graph {graphs}: exit codes {sorted(rc for _, rc in graph.poll())}, teardown max "
-                  f"{max(took.values(), default=0.0):.2f} s", flush=True)
+                  f"{max(took.values(), default=0.0):.2f} s" + (f"; stuck at start, started again: {', '.join(stuck)} "
+                                                                f"(logs in {logs})" if stuck else ""), flush=True)
     t = sorted(teardown_s)
-    print(f"{graphs} graphs, node exits by code {dict(codes)}, hangs caught {len(caught)}; teardown (log line to "
-          f"exit, 20 ms polling): median {t[len(t) // 2]:.2f} s, max {t[-1]:.2f} s" if t else f"{graphs} graphs")
+    print(f"{graphs} graphs, node exits by code {dict(codes)}, hangs caught {len(caught)}, stuck starts "
+          f"{len(stuck_starts)} {stuck_starts}; teardown (log line to exit, 20 ms polling): median "
+          f"{t[len(t) // 2]:.2f} s, max {t[-1]:.2f} s" if t else f"{graphs} graphs")
     return 0
 
 

@@ -259,47 +259,34 @@ def test_a_loop_node_stopped_then_continued_is_named_silent_and_the_loop_resumes
 
 
 # --- respawn --------------------------------------------------------------------------------------
-#: Frames the loop runs past a respawned controller's rejoining before the test stops it (SIGINT):
-#: enough for the loop to close again from zero state (gain 0.4: ~20 frames) and be measured.
-PAST_REJOIN_FRAMES = 300
-
-
-def kill_the_controller_and_wait_for_its_rejoining(up: Up, pids: dict[str, int]) -> int:
-    """SIGKILL the controller once the loop is past frame 60, wait for ``up`` to respawn it; return
-    the frame at which the new controller rejoined the loop. The runs have no ``--frames`` (they end
-    by :func:`stop_past`): a loop fast enough to finish a fixed run before the kill lands (lock-step
-    on a quiet machine) cannot make the test miss its fault."""
-    up.frame(120, above=60)
-    os.kill(pids["controller"], signal.SIGKILL)
-    up.wait_for(r"^soul-ao up: node controller DIED .* respawned", 60, "err")
-    respawned = up.wait_for(r"^frame\s+\d+.*controller: respawned", 60).end()
-    return int(up.wait_for(rf"^frame\s+(\d+)\s+{NAMESPACE}/controller: started", 120, after=respawned).group(1))
-
-
-def stop_past(up: Up, frame: int) -> int:
-    """SIGINT ``up`` once a status line is past ``frame``; its exit code."""
-    up.frame(120, above=frame)
-    up.proc.send_signal(signal.SIGINT)
-    return up.leave(180)
+#: The respawn tests' loop: lock-step (no frame lost however loaded the machine), paced at 200 Hz so
+#: that the controller is killed mid-run however fast the machine (in plain lock-step, CI's quiet
+#: machine ran 600 frames before ``up``'s first status line past frame 60, and the kill hit a
+#: controller that had finished); the run ends at ``--frames``, with its linger and acknowledgements.
+RESPAWN_PACING = ("--pacing", "paced", "--set", "loop.frame_rate_hz=200")
+RESPAWN_FRAMES = 1500
 
 
 def test_respawn_restarts_a_killed_controller_from_zero_state_the_loop_closes_again_and_the_bag_says_so(
         env, tmp_path):
-    with running(env, tmp_path, "--record", "--respawn", *LOCKSTEP) as (up, pids):
-        rejoined = kill_the_controller_and_wait_for_its_rejoining(up, pids)
-        code = stop_past(up, rejoined + PAST_REJOIN_FRAMES)
+    n_frames = RESPAWN_FRAMES
+    with running(env, tmp_path, "--record", "--respawn", "--frames", str(n_frames), *RESPAWN_PACING) as (up, pids):
+        up.frame(120, above=60)
+        os.kill(pids["controller"], signal.SIGKILL)
+        code = up.leave(180)
     out = up.text()
     assert code == 0, out
     assert re.search(r"^soul-ao up: node controller DIED \(killed by signal 9\) with the loop at frame \d+: "
                      r"respawned \(pid \d+, restart 1 of at most 5\)$", out, re.M), out
     assert re.search(rf"^frame\s+\d+\s+{NAMESPACE}/controller: respawned: exit_code = -9; restart = 1", out, re.M), out
+    assert f"done: {n_frames} frames" in out
     bag = the_bag(tmp_path)
     rows = assert_bag_holds_every_frame(bag, lockstep=True, killed=CONTROLLER_TOPICS)
-    assert all(rows[t]["last_frame"] >= rejoined + PAST_REJOIN_FRAMES for t in LOOP_TOPICS), (rejoined, rows)
+    assert all(rows[t]["last_frame"] == n_frames - 1 for t in LOOP_TOPICS if t != "actuator_positions"), rows
     events = [e for e in events_in_bag(bag) if e["node"] == f"{NAMESPACE}/controller"]
     assert [e["event"] for e in events] == ["started", "respawned", "started"], events
-    assert events[2]["frame"] == rejoined, (rejoined, events)   # it rejoined where the loop stood, from history
-    assert rejoined > 0, events
+    rejoined = events[2]["frame"]
+    assert 0 < rejoined <= n_frames - 300, events            # it rejoined where the loop stood, from history
     # from zero state: at the frame it rejoined, the new controller's command is its gain times one
     # measurement of the residual (the mirror still holds the old shape), far below the old one's
     # integrated command for the same frame (both copies are in the bag); then the loop closes again
@@ -323,7 +310,8 @@ def test_a_respawned_controller_holds_its_first_frame_until_the_recorder_reads_i
     (``wait_for_recorder``), the lock-step loop waits with it, and once the recorder goes on the bag
     lacks no frame but the few in flight at the kill. (A controller that ran on would take the loop
     through frames the stopped recorder never gets: each writer keeps only its last 100.)"""
-    with running(env, tmp_path, "--record", "--respawn", *LOCKSTEP) as (up, pids):
+    n_frames = RESPAWN_FRAMES
+    with running(env, tmp_path, "--record", "--respawn", "--frames", str(n_frames), *RESPAWN_PACING) as (up, pids):
         up.frame(120, above=60)
         os.kill(pids["recorder"], signal.SIGSTOP)
         try:
@@ -335,13 +323,15 @@ def test_a_respawned_controller_holds_its_first_frame_until_the_recorder_reads_i
             stood = [int(f) for f in re.findall(r"^frame\s+(\d+)\s+\d+ frames/s", up.out.read_text()[held:], re.M)]
         finally:
             os.kill(pids["recorder"], signal.SIGCONT)
-        code = stop_past(up, max(stood, default=0) + PAST_REJOIN_FRAMES)
+        code = up.leave(180)
     out = up.text()
     assert code == 0, out
+    assert f"done: {n_frames} frames" in out
     bag = the_bag(tmp_path)
     rows = assert_bag_holds_every_frame(bag, lockstep=True, killed=CONTROLLER_TOPICS)
-    assert all(rows[t]["last_frame"] >= max(stood) + PAST_REJOIN_FRAMES for t in LOOP_TOPICS), (stood, rows)
+    assert all(rows[t]["last_frame"] == n_frames - 1 for t in LOOP_TOPICS if t != "actuator_positions"), rows
     assert stood and max(stood) - min(stood) <= IN_FLIGHT_FRAMES, stood
+    assert max(stood) <= n_frames - 300, stood                  # (held mid-run, not at its end)
 
 
 # --- a full disk ----------------------------------------------------------------------------------

@@ -38,7 +38,7 @@ EXIT_WATCHDOG = 1
 TEARDOWN_CUT = int(signal.SIGALRM)
 #: Exit codes of a node that finished its run (a launcher reports TEARDOWN_CUT as a warning).
 FINISHED_CODES = (FINISHED, TEARDOWN_CUT)
-#: The node did not reach its executor's first turn within its start watch (:func:`arm_start_cut`;
+#: The node did not reach its executor's first turn within its start cut (:func:`arm_start_cut`;
 #: its log has every thread's traceback and native stack): SIGUSR2, whose handler is libc's
 #: ``_exit(signum)``: 12. Seen on a loaded 2-core machine, about once in 250 node starts: a loop node
 #: logged its scheduling line and then nothing, not even that its launcher had gone (its main
