@@ -130,7 +130,10 @@ def test_realtime_inside_capacity_stays_closed_with_the_lockstep_sr(cache_env, i
     with busy_processes(2 if permitted else 0):
         realtime = run(cache_env, n_frames, pacing="realtime", overrides=[f"loop.frame_rate_hz={rate:.1f}"],
                        settle_frames=int(rate), rt_priority=20 if permitted else 0)
-    lockstep = run(cache_env, n_frames, pacing="lockstep", overrides=[f"loop.frame_rate_hz={rate:.1f}"])
+    # (from frame 0: the lock-step loop waits for the monitor, else it can run all its frames and
+    # linger before the monitor's readers of the nodes' diagnostics match: seen on a loaded machine)
+    lockstep = run(cache_env, n_frames, pacing="lockstep", overrides=[f"loop.frame_rate_hz={rate:.1f}"],
+                   from_frame_0=True)
     assert not [e for e in realtime["events"] if e["event"] == "loop_opened"], realtime["events"]
     missed, late = counters(realtime, since=realtime["diagnostics_settled"])    # after the first ~2 s
     assert len(realtime["diagnostics"]) == 4, realtime["diagnostics"]
