@@ -1,6 +1,7 @@
 """The ROS 2 node graph with real processes: it closes the loop, reproduces the in-process loop bit
 for bit in lock-step, takes live parameter changes at a logged frame, refuses bad ones, rejoins after
-a node restart, and its executables start the way ``ros2 run`` finds them.
+a node restart, starts a node stuck at start once more, and its executables start the way ``ros2 run``
+finds them.
 
 A small configuration (20x20 sub-apertures, 150 KL modes, 120 controlled, 672 actuators, fast WFS
 model) keeps the processes quick; every process gets OPENBLAS_NUM_THREADS=1 (as the reference does)
